@@ -1,5 +1,8 @@
 """``catre refine``: refine the init poses of a whole data set and write NOCS/SPD results files.
 
+``--format nocs`` (the default) is described here; ``--format bop`` (a BOP split, a BOP19 results
+CSV as init, ``--models``, ``results.csv`` out) is :mod:`catre.cli.refine_bop`.
+
 Inputs: a NOCS-layout ``--data`` directory (``scene_k/XXXX_{depth,mask,meta,label}``) and init
 poses, either a directory of ``results_*.pkl`` (NOCS / SPD / DualPoseNet / ``catre perturb``) or
 the reference init JSON. Each init is matched to its frame by the results' ``image_path`` (or
@@ -48,18 +51,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "refine",
         help="refine init poses of a data set, write results_*.pkl",
         description="Refine the init poses (results_*.pkl directory or the reference init JSON) "
-        "of every frame of a NOCS-layout data set and write NOCS/SPD results files.",
+        "of every frame of a NOCS-layout data set and write NOCS/SPD results files; with --format bop, "
+        "the estimates of a BOP19 results CSV on a BOP split, written as a BOP19 CSV.",
     )
-    p.add_argument("--data", required=True, help="data set root (NOCS layout: scene_k/XXXX_*)")
+    p.add_argument("--data", required=True, help="data set root (NOCS: scene_k/XXXX_*; BOP: e.g. lmo/test)")
     p.add_argument("--format", choices=("nocs", "bop"), default="nocs", help="data set layout")
-    p.add_argument("--init", required=True, help="results_*.pkl directory / pickle, or an init JSON")
-    p.add_argument("--out", required=True, help="output directory for the results_*.pkl files")
+    p.add_argument(
+        "--init", required=True, help="results_*.pkl directory / pickle, or an init JSON (BOP: a BOP19 CSV)"
+    )
+    p.add_argument("--out", required=True, help="output directory (results_*.pkl; BOP: results.csv)")
     p.add_argument("--iters", type=int, default=None, help="iterations (default: the model's, 4)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save N annotated frames in OUT/vis")
     p.add_argument("--seed", type=int, default=0, help="seed of the point sampling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b = p.add_argument_group("BOP (--format bop)")
+    b.add_argument("--models", metavar="DIR", help="models directory (models_info.json, obj_XXXXXX.ply)")
+    b.add_argument(
+        "--prior",
+        choices=("instance", "category"),
+        default=None,
+        help="instance: points of the object's own model (default); category: a bundled category prior",
+    )
+    b.add_argument(
+        "--category",
+        nargs="+",
+        action="extend",
+        metavar="OBJ_ID=NAME",
+        help="category of an obj_id (bottle, bowl, camera, can, laptop, mug); needed by --prior category",
+    )
     add_model_args(p)
     p.set_defaults(func=run)
 
@@ -255,10 +276,12 @@ def run(args: argparse.Namespace) -> int:
     from .common import load_model
 
     if args.format == "bop":
-        raise ValueError(
-            "--format bop is not supported yet by catre refine (BOP objects need instance priors "
-            "and BOP result files); use --format nocs"
-        )
+        from .refine_bop import run_bop
+
+        return run_bop(args)
+    bop_only = [f"--{k}" for k in ("models", "prior", "category") if getattr(args, k, None) is not None]
+    if bop_only:
+        raise ValueError(f"{', '.join(bop_only)}: only used with --format bop")
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     if args.vis < 0:

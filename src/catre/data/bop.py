@@ -10,6 +10,9 @@ Object-frame convention: BOP poses place the *model origin*; this project's pose
 *box centre* (``x_cam = R @ (size * p) + t``, ``p`` in the unit box centred at 0). So
 ``t = t_m2c + R @ center`` with ``center = min + size / 2`` from ``models_info``; the BOP
 translation is kept in ``extra["t_m2c"]`` and the offset in ``extra["model_center"]`` (metres).
+:func:`model_to_box_translation` / :func:`box_to_model_translation` convert between the two.
+
+Results files (the BOP19 CSV) and target lists are read and written by :mod:`catre.data.bop_results`.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -30,14 +33,23 @@ from .depth import load_depth
 from .nocs import ROTATION_ATOL
 from .types import Frame, ObjectAnnotation, ReadReport
 
+if TYPE_CHECKING:
+    import trimesh
+
 __all__ = [
     "BOP_BACKGROUND",
+    "BopGtPose",
     "BopModelInfo",
     "BopScene",
+    "bop_instance_prior",
+    "box_to_model_translation",
     "list_bop_frames",
+    "load_bop_mesh",
     "load_bop_model",
     "load_models_info",
+    "model_to_box_translation",
     "read_bop_frame",
+    "read_bop_gt",
     "read_bop_scene",
 ]
 
@@ -163,6 +175,97 @@ def load_bop_model(path: str | os.PathLike[str], unit_scale: float = _MM) -> np.
     return v * unit_scale
 
 
+def load_bop_mesh(path: str | os.PathLike[str], unit_scale: float = _MM) -> trimesh.Trimesh:
+    """A BOP model PLY as a mesh, vertices scaled by ``unit_scale`` (default mm -> m; 1.0 keeps mm).
+
+    Raises:
+        FileNotFoundError / ValueError: missing file, unreadable file, no vertices or no faces.
+    """
+    import trimesh  # heavy import, only needed here
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"model file not found: {p}")
+    try:
+        mesh = trimesh.load(p, process=False, force="mesh")
+    except Exception as exc:
+        raise ValueError(f"model file {p} cannot be read: {exc}") from exc
+    if len(getattr(mesh, "vertices", [])) == 0 or len(getattr(mesh, "faces", [])) == 0:
+        raise ValueError(f"model file {p} has no triangles (a mesh is needed)")
+    return trimesh.Trimesh(np.asarray(mesh.vertices, np.float64) * unit_scale, mesh.faces, process=False)
+
+
+def model_to_box_translation(R: np.ndarray, t_m2c: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """BOP model-origin translation -> this project's box-centre translation.
+
+    ``t = t_m2c + R @ center``: the box centre sits at ``center`` in the model frame.
+
+    Args:
+        R: (B, 3, 3) or (3, 3) rotations model -> camera.
+        t_m2c: (B, 3) or (3,) translations of the model origin.
+        center: (B, 3) or (3,) box centres in the model frame, same unit as ``t_m2c``.
+
+    Returns:
+        (B, 3) or (3,) float64 box-centre translations.
+    """
+    R, t_m2c, c = (np.asarray(x, dtype=np.float64) for x in (R, t_m2c, center))
+    return t_m2c + np.einsum("...ij,...j->...i", R, c)
+
+
+def box_to_model_translation(R: np.ndarray, t: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`model_to_box_translation`: ``t_m2c = t - R @ center``; shapes as there.
+
+    A refined *size* plays no part: BOP poses place the unscaled model, whose box centre is
+    put at the refined box centre ``t``.
+    """
+    R, t, c = (np.asarray(x, dtype=np.float64) for x in (R, t, center))
+    return t - np.einsum("...ij,...j->...i", R, c)
+
+
+def _sample_surface(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``(n, 3)`` points uniform on the surface (faces drawn by area, uniform barycentrics)."""
+    tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not area.sum() > 0:
+        raise ValueError("the model has no surface area")
+    f = rng.choice(len(tri), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1  # fold the square onto the triangle
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = tri[f, 0], tri[f, 1], tri[f, 2]
+    return a + u[:, None] * (b - a) + v[:, None] * (c - a)
+
+
+def bop_instance_prior(
+    model: trimesh.Trimesh | np.ndarray, info: BopModelInfo, n: int, seed: int = 0, oversample: int = 8
+) -> np.ndarray:
+    """The object's own shape as a prior: ``(n, 3)`` float32 points in the unit box.
+
+    Points are drawn uniformly on the mesh surface (``oversample * n`` of them; for an
+    ``(V, 3)`` vertex array, the vertices) and thinned to ``n`` by farthest-point sampling, then
+    normalised with the model box of ``models_info`` (``p = (x - center) / size``), the box the
+    BOP poses are converted to, so the prior lies in ``[-0.5, 0.5]^3``.
+
+    Args:
+        model: the mesh in metres (:func:`load_bop_mesh`) or its ``(V, 3)`` vertices (m).
+        info: the object's ``models_info`` entry.
+        n: points (the network's N_p).
+    """
+    from .priors import fps_prior, resolve_prior
+
+    rng = np.random.default_rng(seed)
+    if isinstance(model, np.ndarray):
+        pts = np.asarray(model, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+            raise ValueError(f"model points must have shape (V, 3), got {pts.shape}")
+    else:
+        pts = _sample_surface(model, max(oversample, 1) * n, rng)
+    p = (pts - info.center) / info.size
+    if len(p) >= n:
+        return fps_prior(p, n, seed=int(rng.integers(2**31)))
+    return resolve_prior(p.astype(np.float32), n, seed=seed)[0]  # too few vertices: repeat some
+
+
 # ----------------------------------------------------------------------------- scenes
 @dataclass
 class BopScene:
@@ -219,6 +322,49 @@ def list_bop_frames(split_dir: str | os.PathLike[str]) -> list[tuple[Path, int]]
     for sd in sorted(p for p in root.iterdir() if (p / "scene_camera.json").is_file()):
         cam_p = sd / "scene_camera.json"
         out.extend((sd, im) for im in sorted(_int_keys(_load_json(cam_p), cam_p)))
+    return out
+
+
+@dataclass(eq=False)
+class BopGtPose:
+    """One ``scene_gt.json`` entry in BOP units (the evaluation works in mm).
+
+    Attributes:
+        gt_index: position in the image's gt list (the ``mask_visib`` file index).
+        obj_id: BOP object id.
+        R: (3, 3) rotation model -> camera; t: (3,) model-origin translation, mm.
+        visib_fract: visible fraction from ``scene_gt_info.json`` (None without that file).
+    """
+
+    gt_index: int
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+    visib_fract: float | None = None
+
+
+def read_bop_gt(scene: BopScene, im_id: int) -> list[BopGtPose]:
+    """The ground-truth poses of one image, validated, in mm (no images are read).
+
+    Raises:
+        ValueError: an entry without ``cam_R_m2c``/``cam_t_m2c``/``obj_id``, non-numbers, NaN or a
+            non-rotation (naming the file, image and gt index).
+    """
+    d = scene.scene_dir
+    infos = scene.gt_info.get(im_id) if scene.gt_info is not None else None
+    out = []
+    for g, e in enumerate(scene.gt.get(im_id, [])):
+        where = f"{d / 'scene_gt.json'} image {im_id} gt {g}"
+        if not isinstance(e, Mapping) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(e):
+            raise ValueError(f"{where}: expected cam_R_m2c, cam_t_m2c and obj_id")
+        R = _floats(e["cam_R_m2c"], 9, f"{where} cam_R_m2c").reshape(3, 3)
+        if not bool(is_rotation(R, atol=ROTATION_ATOL)):
+            raise ValueError(f"{where}: cam_R_m2c is not a rotation (tolerance {ROTATION_ATOL})")
+        t = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c")
+        vf = None
+        if infos is not None and "visib_fract" in infos[g]:
+            vf = float(_floats([infos[g]["visib_fract"]], 1, f"{where} visib_fract")[0])
+        out.append(BopGtPose(g, int(e["obj_id"]), R, t, vf))
     return out
 
 

@@ -19,7 +19,8 @@ Symmetries: ``symmetries_discrete`` (flattened 4x4, translation in model units) 
 ``symmetries_continuous`` (``axis``, ``offset``) discretised so that a surface point at the
 diameter's distance from the axis moves by at most ``max_sym_disc_step`` x diameter
 (``ceil(pi / step)`` rotations over the full turn, identity included, as in the current toolkit).
-Rendering is catre's embree ray caster (:func:`catre.data.render.render_scene`).
+Rendering is catre's embree ray caster (:func:`catre.data.render.render_scene`). Matching
+estimates to gt instances and averaging over a data set: :mod:`catre.eval.bop_protocol`.
 """
 
 from __future__ import annotations
