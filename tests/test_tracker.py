@@ -1,7 +1,9 @@
-"""Synthetic sequences and the multi-object tracker (state carry-over, re-initialisation)."""
+"""Synthetic sequences, the multi-object tracker (state carry-over, re-initialisation), ``catre track``
+(``--init``) and ``catre eval tracking``."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
@@ -13,9 +15,18 @@ import catre
 from _refine_helpers import identity_model
 from catre.cli.main import main
 from catre.data.nocs import list_frames, read_frame
+from catre.data.results import (
+    ImageResult,
+    read_raw_results,
+    read_results_pkl,
+    write_init_json,
+    write_results_pkl,
+)
 from catre.data.synth import SynthConfig, generate_dataset
+from catre.eval.tracking import match_nearest, pair_tracking_results
 from catre.geometry.rotations import geodesic_angle
-from catre.track import CAPTRA_JITTER, Tracker, jitter_pose
+from catre.model.checkpoint import save_checkpoint
+from catre.track import CAPTRA_JITTER, Tracker, jitter_pose, read_track_inits
 
 N_FRAMES = 4
 
@@ -122,3 +133,142 @@ def test_track_cli(sequence: Path, tmp_path: Path, capsys) -> None:
     assert len(list(out.glob("results_*.pkl"))) == N_FRAMES
     m = json.loads((out / "tracking_metrics.json").read_text())
     assert {"miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "per_class", "hz"} <= set(m)
+
+
+# ----------------------------------------------------------------------------- eval tracking, --init
+SUMMARY_KEYS = ("miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "n_frames", "per_class", "all_frames")
+
+
+@pytest.fixture(scope="module")
+def identity_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # an identity network keeps every init: the tracked poses are known exactly
+    return save_checkpoint(tmp_path_factory.mktemp("ck") / "identity.pt", identity_model())
+
+
+@pytest.fixture(scope="module")
+def tracked(sequence: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("tracked") / "track"
+    args = ["track", "--data", str(sequence), "--out", str(out), "--random-weights", "--config", "catre_256"]
+    assert main([*args, "--iters", "1", "--no-progress"]) == 0
+    return out
+
+
+def test_eval_tracking_equals_track_metrics(tracked: Path, tmp_path: Path, capsys) -> None:
+    capsys.readouterr()
+    js, md = tmp_path / "m.json", tmp_path / "m.md"
+    assert (
+        main(["eval", "tracking", str(tracked), "--json", str(js), "--per-class", "--markdown", str(md)]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "overall" in text and "all frames" in text and "5°5cm" in text
+    ev = json.loads(js.read_text())
+    tm = json.loads((tracked / "tracking_metrics.json").read_text())
+    for k in SUMMARY_KEYS:
+        assert ev[k] == tm[k], k  # exactly, not approximately
+    assert ev["pairing"]["pairs"] == ev["n_frames"] == ev["pairing"]["paired_by_track_inst_ids"]
+    assert ev["pairing"]["unpaired_predictions"] == 0
+    cats = set(tm["per_class"])
+    assert md.read_text().startswith("| category |") and all(f"| {c} |" in md.read_text() for c in cats)
+
+
+def test_pairing_without_instance_ids_uses_nearest(tracked: Path) -> None:
+    raw = read_raw_results(tracked)
+    ref = pair_tracking_results(raw).evaluate()
+    shuffled = []
+    for d in raw:
+        d = {k: v for k, v in d.items() if k not in ("gt_inst_ids", "track_inst_ids")}
+        order = np.arange(len(d["gt_class_ids"]))[::-1]  # gt in another order: pairing must not care
+        for k in ("gt_class_ids", "gt_bboxes", "gt_RTs", "gt_scales", "gt_handle_visibility"):
+            d[k] = d[k][order]
+        shuffled.append(d)
+    pairs = pair_tracking_results(shuffled[::-1])  # and the files in another order
+    assert set(pairs.paired_by) == {"nearest"}
+    rep = pairs.evaluate()
+    assert rep.summary() == ref.summary()
+
+
+def test_match_nearest_is_one_to_one_within_class() -> None:
+    ta = np.array([[0.0, 0, 1], [0.5, 0, 1], [0, 0, 2]])
+    tb = np.array([[0.45, 0, 1], [0.05, 0, 1], [9, 9, 9]])
+    assert match_nearest(["mug", "mug", "can"], ta, ["mug", "mug", "bowl"], tb) == [(0, 1), (1, 0)]
+    assert match_nearest([], np.zeros((0, 3)), ["mug"], tb[:1]) == []
+
+
+def _track_init(sequence: Path, out: Path, init: Path, ckpt: Path, capsys) -> tuple[str, dict]:
+    capsys.readouterr()
+    args = ["track", "--data", str(sequence), "--out", str(out), "--init", str(init), "--ckpt", str(ckpt)]
+    assert main([*args, "--iters", "1", "--no-progress"]) == 0
+    return capsys.readouterr().out, json.loads((out / "tracking_metrics.json").read_text())
+
+
+def test_track_init_from_results_file(sequence: Path, identity_ckpt: Path, tmp_path: Path, capsys) -> None:
+    f0 = read_frame(sequence, "scene_1/0000")
+    keep, drop = f0.objects[:-1], f0.objects[-1]
+    preds = [dataclasses.replace(o, inst_id=i, score=1.0) for i, o in enumerate(keep)]
+    init = tmp_path / "init"
+    res = ImageResult(gt=list(f0.objects), pred=preds, image_path="scene_1/0000", frame_id="scene_1/0000")
+    res.pred.append(dataclasses.replace(preds[0], inst_id=len(preds)))  # names no labelled object
+    ids = [o.inst_id for o in keep] + [99]
+    write_results_pkl(init / "results_scene_1_0000.pkl", res, {"pred_inst_ids": ids})
+    ghost = ImageResult(gt=[], pred=preds[:1], image_path="scene_9/0007")  # a frame not in the data
+    write_results_pkl(init / "results_scene_9_0007.pkl", ghost)
+    out = tmp_path / "track"
+    text, m = _track_init(sequence, out, init, identity_ckpt, capsys)
+    assert "scene_9/0007" in text and m["init_frames_not_in_data"] == ["scene_9/0007"]
+    assert f"instance(s) {drop.inst_id}" in text and m["untracked_objects"] == {"scene_1": [drop.inst_id]}
+    assert m["init"] == str(init) and m["reinits"] == len(keep)
+    assert len(m["init_entries_unmatched"]) == 1 and "instance 99" in m["init_entries_unmatched"][0]
+    raw = sorted(read_raw_results(out), key=lambda d: d["image_path"])
+    assert len(raw) == N_FRAMES
+    for k, d in enumerate(raw):
+        ids = d["track_inst_ids"].tolist()
+        assert drop.inst_id not in ids and sorted(ids) == sorted(o.inst_id for o in keep)
+        assert d["track_status"] == ["initialized" if k == 0 else "tracked"] * len(keep)
+    # frame 0 starts from the file's poses (= the gt), and the identity network keeps them
+    first = read_results_pkl(out / "results_scene_1_0000.pkl")
+    gt = {o.inst_id: o for o in f0.objects}
+    for p, tid in zip(first.pred, raw[0]["track_inst_ids"], strict=True):
+        np.testing.assert_allclose(p.t, gt[int(tid)].t, atol=1e-6)
+        np.testing.assert_allclose(p.size, gt[int(tid)].size, rtol=1e-6)
+    assert m["miou"] > 50 and m["n_frames"] == N_FRAMES * len(keep)
+
+
+def test_track_init_json_matched_by_nearest(
+    sequence: Path, identity_ckpt: Path, tmp_path: Path, capsys
+) -> None:
+    # starts at frame 1 (nothing before), entries without inst_id: matched by class + translation
+    f1 = read_frame(sequence, "scene_1/0001")
+    init = write_init_json(tmp_path / "init.json", {"scene_1/0001": list(f1.objects)[::-1]})
+    _, m = _track_init(sequence, tmp_path / "track", init, identity_ckpt, capsys)
+    assert m["untracked_objects"] == {} and m["no_init_updates"] == len(
+        read_frame(sequence, "scene_1/0000").objects
+    )
+    first = read_results_pkl(tmp_path / "track" / "results_scene_1_0001.pkl")
+    d = read_raw_results(tmp_path / "track" / "results_scene_1_0001.pkl")[0]
+    gt = {o.inst_id: o for o in f1.objects}
+    for p, tid in zip(first.pred, d["track_inst_ids"], strict=True):
+        np.testing.assert_allclose(p.t, gt[int(tid)].t, atol=1e-6)  # each init found its own object
+    assert read_raw_results(tmp_path / "track" / "results_scene_1_0000.pkl")[0]["pred_RTs"].shape == (0, 4, 4)
+
+
+@pytest.mark.parametrize("name, content", [("bad.json", b"{not json"), ("bad.pkl", b"\x00garbage")])
+def test_track_init_malformed_file(sequence: Path, tmp_path: Path, capsys, name: str, content: bytes) -> None:
+    bad = tmp_path / name
+    bad.write_bytes(content)
+    with pytest.raises(ValueError, match=str(bad)):
+        read_track_inits(bad)
+    args = [
+        "track",
+        "--data",
+        str(sequence),
+        "--out",
+        str(tmp_path / "o"),
+        "--init",
+        str(bad),
+        "--random-weights",
+    ]
+    capsys.readouterr()
+    assert main(args) == 1
+    assert str(bad) in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # --init and --jitter exclude each other
+        main([*args, "--jitter", "none"])

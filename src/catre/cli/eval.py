@@ -4,7 +4,18 @@
 [--compare OTHER --labels A B]``: the NOCS protocol (:func:`catre.eval.nocs.evaluate_nocs`) on a
 directory of ``results_*.pkl`` files or one pickle holding a dict or a list of dicts. Prints the
 paper-style table; ``--json`` writes the summary in percent (with ``--compare``:
-``{label: summary}``). ``bop`` and ``tracking`` are to come as sibling sub-commands.
+``{label: summary}``).
+
+``catre eval bop RESULTS.csv --data SPLIT_DIR --models MODELS_DIR ...``: the BOP19 protocol
+(AR of VSD, MSSD, MSPD) on a BOP results CSV; see :mod:`catre.cli.eval_bop`.
+
+``catre eval tracking RESULTS [--json OUT] [--per-class] [--markdown OUT]``: tracking metrics
+(mIoU, rotation / translation errors, 5°5cm; :mod:`catre.eval.tracking`) of a ``catre track``
+output (or any per-frame results): each prediction is paired with its gt object by
+``track_inst_ids`` -> ``gt_inst_ids`` when the files have them, else by class and nearest gt
+translation (:func:`catre.eval.tracking.pair_tracking_results`). Prints ``overall`` (mean over
+the categories) and ``all frames`` (pooled), ``--per-class`` one row per category; ``--json``
+writes the same summary as ``catre track``'s ``tracking_metrics.json`` plus a ``pairing`` count.
 """
 
 from __future__ import annotations
@@ -16,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from catre.data.results import read_raw_results as load_raw_results
+
+from .eval_bop import add_bop_parser
 
 __all__ = ["add_parser", "load_raw_results", "run"]
 
@@ -38,6 +51,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="reference code to agree with (differs only in symmetric rotation-error edge cases)",
     )
     n.set_defaults(func=run)
+    add_bop_parser(protocols)
+    k = protocols.add_parser("tracking", help="tracking mIoU / R / t errors / 5°5cm of catre track results")
+    k.add_argument("results", help="catre track output directory (results_*.pkl), or one pickle")
+    k.add_argument("--json", metavar="OUT", help="write the summary as JSON")
+    k.add_argument("--per-class", action="store_true", help="add one row per category to the table")
+    k.add_argument("--markdown", metavar="OUT", help="write the table as markdown")
+    k.set_defaults(func=run_tracking)
     p.set_defaults(func=lambda args: _no_protocol(p))
 
 
@@ -97,4 +117,27 @@ def run(args: argparse.Namespace) -> int:
                 name = f"iterations_{lab}.md" if args.compare else "iterations.md"
                 (out / name).write_text(text)
                 print(f"\naccuracy vs iteration ({lab}):\n{text}", end="")
+    return 0
+
+
+def run_tracking(args: argparse.Namespace) -> int:
+    """``catre eval tracking``: pair, evaluate, print the table, write JSON / markdown."""
+    from catre.eval.tracking import pair_tracking_results, tracking_table
+
+    pairs = pair_tracking_results(load_raw_results(args.results))
+    if not len(pairs):
+        raise ValueError(f"{args.results}: no prediction could be paired with a gt object")
+    rep = pairs.evaluate()
+    print(tracking_table(rep, per_class=args.per_class), end="")
+    if pairs.unpaired_pred:
+        print(f"{len(pairs.unpaired_pred)} prediction(s) without a gt object (not evaluated), e.g.:")
+        for msg in pairs.unpaired_pred[:10]:
+            print(f"  {msg}")
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(tracking_table(rep, per_class=args.per_class, fmt="markdown"))
+    if args.json:
+        payload = {**rep.summary(), "pairing": pairs.summary()}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(_json_ready(payload), indent=2, allow_nan=False) + "\n")
     return 0

@@ -7,12 +7,24 @@ perturbed with CAPTRA's jitter (:data:`catre.track.CAPTRA_JITTER`; ``--jitter no
 exact ground truth), and is re-initialised the same way when frames are not consecutive or the
 object was lost (see :class:`catre.Tracker`); re-initialisations are counted.
 
+``--init FILE`` replaces the ground truth by user-supplied initial poses, in either format
+``catre refine --init`` reads (a ``results_*.pkl`` directory / pickle or the reference init
+JSON; :mod:`catre.track.inits`), used as given (no jitter, so ``--jitter`` is refused with it).
+Each entry is matched to a labelled object by the instance id it names (``pred_inst_ids`` /
+``inst_id``), else by class and nearest translation. A track starts at the first frame where
+its object has an entry; an object without any entry is not tracked (listed at the end). After a
+loss (or a skipped frame) the object is re-initialised from the file's entry for that frame when
+there is one; otherwise it stays lost (no prediction is written for it) until a frame that has
+one. Frames of the file that are not in ``--data`` and entries that match no object are reported.
+
 Output (``--out``): one ``results_*.pkl`` per frame in the NOCS/SPD format (gt from the labels,
 predictions = the tracked poses of the labelled objects, ``pred_scores`` 1, ``pred_bboxes`` the
 gt boxes, ``pred_RTs_iter`` / ``pred_scales_iter`` with index 0 = the frame's init), plus
-``track_inst_ids``, ``track_status`` and ``track_reinit`` per prediction; and
-``tracking_metrics.json`` (mIoU, rotation / translation errors, 5°5cm, per category and overall,
-from :func:`catre.eval.tracking.evaluate_tracking`).
+``track_inst_ids``, ``track_status`` and ``track_reinit`` per prediction and ``gt_inst_ids``
+(the labelled instance id of each gt entry); and ``tracking_metrics.json`` (mIoU, rotation /
+translation errors, 5°5cm, per category and overall). The metrics pair predictions with gt
+objects through :func:`catre.eval.tracking.pair_tracking_results` on exactly what is written, so
+``catre eval tracking OUT`` reproduces them.
 """
 
 from __future__ import annotations
@@ -37,12 +49,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "track",
         help="track objects through sequences, write results and tracking metrics",
         description="Track every labelled object of NOCS-layout sequences with CATRE (previous "
-        "estimate = next init; first frame and re-inits from the jittered ground truth).",
+        "estimate = next init; first frame and re-inits from the jittered ground truth, or from "
+        "--init FILE).",
     )
     p.add_argument("--data", required=True, help="sequence root (scene_k/XXXX_*) or one scene directory")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--iters", type=int, default=None, help="iterations per frame (default: the model's)")
-    p.add_argument("--jitter", choices=("captra", "none"), default="captra", help="init noise")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument(
+        "--jitter",
+        choices=("captra", "none"),
+        default="captra",
+        help="noise of the ground-truth inits (default captra); not with --init",
+    )
+    src.add_argument(
+        "--init",
+        metavar="FILE",
+        help="initial poses instead of the ground truth: a results_*.pkl directory / pickle or an "
+        "init JSON (as catre refine --init), used without jitter; objects without an entry are not "
+        "tracked, a lost track restarts only at a frame the file has an entry for",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the init jitter")
     p.add_argument(
         "--max-step", type=float, default=0.1, help="per-frame motion (m) beyond which a pose diverged"
@@ -102,11 +128,12 @@ def run(args: argparse.Namespace) -> int:
 
     import catre
     from catre.data.nocs import read_frame
-    from catre.data.results import ImageResult, write_results_pkl
+    from catre.data.results import ImageResult, result_to_dict, write_results_pkl
     from catre.data.types import ObjectAnnotation
     from catre.eval.perturb import results_name
-    from catre.eval.tracking import evaluate_tracking
+    from catre.eval.tracking import pair_tracking_results, tracking_table
     from catre.track import CAPTRA_JITTER, Tracker, jitter_pose
+    from catre.track.inits import frame_key, match_inits, read_track_inits
     from catre.viz.draw import annotate
 
     from .common import load_model
@@ -114,17 +141,32 @@ def run(args: argparse.Namespace) -> int:
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     root, seqs = sequences(Path(args.data))
+    by_key = None
+    init_not_in_data: list[str] = []
+    if args.init:
+        init_file = read_track_inits(args.init)
+        by_key = {frame_key(fid): objs for fid, objs in init_file.items()}
+        in_data = {frame_key(f) for fids in seqs.values() for f in fids}
+        init_not_in_data = [fid for fid in init_file if frame_key(fid) not in in_data]
+        if len(init_not_in_data) == len(init_file):
+            raise ValueError(
+                f"--init {args.init}: none of its {len(init_file)} frame(s) is in --data {args.data}"
+            )
     ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    rows: dict[str, list[Any]] = {k: [] for k in ("R", "t", "s", "Rg", "tg", "sg", "cat", "hv")}
+    written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
     broken: dict[str, str] = {}
-    n_frames = n_updates = n_reinit = n_lost = n_vis = 0
+    unmatched: list[str] = []  # init entries that matched no labelled object
+    untracked: dict[str, list[int]] = {}  # per scene: objects never initialised (no init entry)
+    n_frames = n_updates = n_reinit = n_lost = n_vis = n_waiting = 0
     t_track = 0.0
     bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=args.no_progress)
     for scene, fids in seqs.items():
         tracker = Tracker(ref, args.iters, min_points=args.min_points, max_step=args.max_step)
+        seen: set[int] = set()
+        started: set[int] = set()
         for fid in fids:
             bar.update()
             frame_no = int(fid.rpartition("/")[2])
@@ -136,30 +178,34 @@ def run(args: argparse.Namespace) -> int:
                 continue
             masks = {o.inst_id: frame.mask == o.inst_id for o in frame.objects}
             cats = {o.inst_id: o.category for o in frame.objects}
-            # new, lost or non-consecutive objects start again from their (jittered) ground truth
-            inits = {
-                o.inst_id: (o.R, o.t, o.size)
-                if args.jitter == "none"
-                else jitter_pose(
-                    o.R, o.t, o.size, CAPTRA_JITTER, _jitter_rng(args.seed, scene, o.inst_id, frame_no)
-                )
-                for o in frame.objects
-                if tracker.needs_init(o.inst_id, frame_no)
-            }
+            if by_key is not None:
+                # the file's entries of this frame; the tracker uses them only for objects that
+                # need an init, and reports the others of those as "no_init" (not tracked here)
+                inits, notes = match_inits(frame.objects, by_key.get(frame_key(fid), []))
+                unmatched += [f"{fid}: {n}" for n in notes]
+            else:
+                # new, lost or non-consecutive objects start again from their (jittered) ground truth
+                inits = {
+                    o.inst_id: (o.R, o.t, o.size)
+                    if args.jitter == "none"
+                    else jitter_pose(
+                        o.R, o.t, o.size, CAPTRA_JITTER, _jitter_rng(args.seed, scene, o.inst_id, frame_no)
+                    )
+                    for o in frame.objects
+                    if tracker.needs_init(o.inst_id, frame_no)
+                }
             tic = time.perf_counter()
             ups = tracker.step(frame_no, frame.depth, frame.intrinsics, masks, cats, inits, frame.depth_scale)
             t_track += time.perf_counter() - tic
             n_frames += 1
+            seen.update(masks)
+            started.update(k for k, u in ups.items() if u.R is not None)
+            n_waiting += sum(u.status == "no_init" for u in ups.values())
             have = [o for o in frame.objects if ups[o.inst_id].R is not None]
             u_have = [ups[o.inst_id] for o in have]
             n_updates += len(u_have)
             n_reinit += sum(u.reinit for u in u_have)
             n_lost += sum(u.status == "lost" for u in u_have)
-            for o, u in zip(have, u_have, strict=True):
-                for k, v in (("R", u.R), ("t", u.t), ("s", u.s), ("Rg", o.R), ("tg", o.t), ("sg", o.size)):
-                    rows[k].append(v)
-                rows["cat"].append(o.category)
-                rows["hv"].append(o.handle_visible)
             preds = [
                 ObjectAnnotation(
                     inst_id=j, category=o.category, class_id=o.class_id, R=u.R, t=u.t, size=u.s,
@@ -169,15 +215,20 @@ def run(args: argparse.Namespace) -> int:
             ]  # fmt: skip
             res = ImageResult(gt=list(frame.objects), pred=preds, image_path=fid, frame_id=fid)
             RTs, scales = _iter_arrays(u_have)
+            ids = {
+                "track_inst_ids": np.array([o.inst_id for o in have], dtype=np.int32),
+                "gt_inst_ids": np.array([o.inst_id for o in frame.objects], dtype=np.int32),
+                "track_status": [u.status for u in u_have],
+            }
             extra = {
                 "pred_RTs_iter": RTs,
                 "pred_scales_iter": scales,
-                "track_inst_ids": np.array([o.inst_id for o in have], dtype=np.int32),
-                "track_status": [u.status for u in u_have],
+                **ids,
                 "track_reinit": np.array([u.reinit for u in u_have], dtype=bool),
                 "track_messages": [u.message or "" for u in u_have],
             }
             write_results_pkl(out_dir / results_name(fid), res, extra)
+            written.append(result_to_dict(res, ids))  # the same arrays as the file, less the bulk
             if n_vis < args.vis:
                 img = annotate(
                     frame.color, frame.intrinsics, gt=[(o.R, o.t, o.size) for o in have],
@@ -186,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
                 (out_dir / "vis").mkdir(exist_ok=True)
                 img.save(out_dir / "vis" / (fid.replace("/", "_") + ".png"))
                 n_vis += 1
+        if seen - started:
+            untracked[scene] = sorted(seen - started)
     bar.close()
 
     print(
@@ -196,25 +249,31 @@ def run(args: argparse.Namespace) -> int:
         print(f"skipped {len(broken)} broken frame(s):")
         for fid, msg in list(broken.items())[:20]:
             print(f"  {fid}: {msg}")
+    if init_not_in_data:
+        print(f"{len(init_not_in_data)} frame(s) of --init are not in --data (ignored):")
+        for fid in init_not_in_data[:20]:
+            print(f"  {fid}")
+    if unmatched:
+        print(f"init entries that matched no labelled object (ignored): {len(unmatched)}")
+        for msg in unmatched[:20]:
+            print(f"  {msg}")
+    if untracked:
+        n = sum(map(len, untracked.values()))
+        print(f"{n} object(s) had no init entry in any frame and were not tracked:")
+        for scene, keys in untracked.items():
+            print(f"  {scene}: instance(s) {', '.join(map(str, keys))}")
+    if n_waiting:
+        print(f"{n_waiting} object-frame(s) needed an init the --init file does not give: not tracked there")
     if not n_updates:
         print("no object was tracked")
         return 1
     hz = n_frames / t_track if t_track > 0 else float("nan")
     ohz = n_updates / t_track if t_track > 0 else float("nan")
     print(f"speed: {hz:.1f} Hz ({ohz:.1f} object updates/s; {ref.device}, {args.precision})")
-    rep = evaluate_tracking(
-        np.stack(rows["R"]), np.stack(rows["t"]), np.stack(rows["s"]),
-        np.stack(rows["Rg"]), np.stack(rows["tg"]), np.stack(rows["sg"]), rows["cat"], rows["hv"],
-    )  # fmt: skip
-    head = f"{'category':<10} {'frames':>7} {'mIoU':>6} {'R err (deg)':>12} {'t err (cm)':>11} {'5°5cm':>6}"
-    print(head)
-    print("-" * len(head))
-    lines = [*rep.per_class.items(), ("overall", rep.overall)]
-    for name, m in lines:
-        print(
-            f"{name:<10} {int(m['n_frames']):>7} {m['miou']:6.1f} {m['rot_err_deg']:12.2f} "
-            f"{m['trans_err_cm']:11.2f} {m['acc_5deg_5cm']:6.1f}"
-        )
+    # the same pairing as `catre eval tracking` on the written files: one implementation
+    pairs = pair_tracking_results(written)
+    rep = pairs.evaluate()
+    print(tracking_table(rep), end="")
     summary = {
         **rep.summary(),
         "hz": hz,
@@ -223,6 +282,11 @@ def run(args: argparse.Namespace) -> int:
         "reinits": n_reinit,
         "lost": n_lost,
         "broken_frames": broken,
+        "init": str(args.init) if args.init else f"ground truth, jitter {args.jitter}",
+        "init_frames_not_in_data": init_not_in_data,
+        "init_entries_unmatched": unmatched,
+        "untracked_objects": untracked,
+        "no_init_updates": n_waiting,
     }
     (out_dir / "tracking_metrics.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0

@@ -3,7 +3,7 @@
 - :mod:`.nocs`: the category-level NOCS protocol with the corrected 3D IoU (``evaluate_nocs``).
 - :mod:`.pose`: pose errors, ADD, ADD-S, their accuracy and AUC.
 - :mod:`.bop`: BOP's MSSD, MSPD, VSD and average recalls.
-- :mod:`.tracking`: tracking mIoU, errors and 5°5cm.
+- :mod:`.tracking`: tracking mIoU, errors and 5°5cm; pairing tracked results with their gt.
 - :mod:`.report`: paper-style tables; :mod:`.plots`: AP curves and accuracy vs iteration
   (matplotlib is imported only when a figure is drawn).
 """
@@ -41,11 +41,20 @@ from .pose import (
     translation_error_cm,
 )
 from .report import format_table, summaries_table
-from .tracking import TrackingReport, box_iou_frames, evaluate_tracking
+from .tracking import (
+    TrackingPairs,
+    TrackingReport,
+    box_iou_frames,
+    evaluate_tracking,
+    match_nearest,
+    pair_tracking_results,
+    tracking_table,
+)
 
 __all__ = [
     "NocsReport",
     "PoseErrors",
+    "TrackingPairs",
     "TrackingReport",
     "add",
     "add_accuracy",
@@ -65,9 +74,11 @@ __all__ = [
     "iou_matrix",
     "iteration_table",
     "match_iou",
+    "match_nearest",
     "match_pose",
     "mspd",
     "mssd",
+    "pair_tracking_results",
     "plot_ap_curves",
     "pose_errors",
     "rotation_error_deg",
@@ -75,6 +86,7 @@ __all__ = [
     "rt_errors",
     "summaries_table",
     "symmetry_transformations",
+    "tracking_table",
     "translation_error_cm",
     "voc_ap",
     "vsd",

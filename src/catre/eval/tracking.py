@@ -5,12 +5,20 @@ the gt box, rotation and translation errors, 5°5cm accuracy; per category and o
 ``all_frames`` pools every frame. IoU is the corrected NOCS IoU of :mod:`catre.geometry.boxes`
 (axis-aligned boxes of the transformed corners), best of 20 rotations about the object y axis
 for symmetric objects; rotation errors use the y-axis angle for those.
+
+:func:`pair_tracking_results` turns per-frame results dicts (``catre track``'s ``results_*.pkl``)
+into the arrays :func:`evaluate_tracking` takes: each tracked prediction is paired with its gt
+object by ``track_inst_ids`` -> ``gt_inst_ids`` (the labelled instance ids, which ``catre track``
+writes) when the file has both, otherwise by class and nearest gt translation (greedy one-to-one,
+closest pairs first). ``catre track`` and ``catre eval tracking`` both use it, so their numbers
+agree exactly. :func:`tracking_table` prints the per-category / overall table.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 
@@ -18,7 +26,15 @@ from ..geometry.boxes import aabb_iou_3d, transform_box
 from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric, y_symmetry_rotations
 from .pose import rotation_error_deg, translation_error_cm
 
-__all__ = ["TrackingReport", "box_iou_frames", "evaluate_tracking"]
+__all__ = [
+    "TrackingPairs",
+    "TrackingReport",
+    "box_iou_frames",
+    "evaluate_tracking",
+    "match_nearest",
+    "pair_tracking_results",
+    "tracking_table",
+]
 
 
 def box_iou_frames(
@@ -134,3 +150,238 @@ def evaluate_tracking(
     overall = {k: float(np.mean([v[k] for v in per_class.values()])) for k in keys}
     overall["n_frames"] = float(n)
     return TrackingReport(per_class, overall, _metrics(iou, re, te), iou, re, te)
+
+
+# ----------------------------------------------------------------------------- pairing
+def match_nearest(
+    classes_a: Sequence[str | int] | np.ndarray,
+    t_a: np.ndarray,
+    classes_b: Sequence[str | int] | np.ndarray,
+    t_b: np.ndarray,
+) -> list[tuple[int, int]]:
+    """One-to-one matching of ``a`` to ``b`` within a class, closest translations first (greedy).
+
+    Args:
+        classes_a: (A,) class names or ids; t_a: (A, 3) translations (metres).
+        classes_b: (B,) class names or ids; t_b: (B, 3).
+
+    Returns:
+        ``[(i, j), ...]`` sorted by ``i``; an entry of either side left without a partner of its
+        class is absent. Ties go to the lower indices (deterministic).
+    """
+    ca, cb = np.asarray(classes_a).reshape(-1), np.asarray(classes_b).reshape(-1)
+    ta = np.asarray(t_a, dtype=np.float64).reshape(-1, 3)
+    tb = np.asarray(t_b, dtype=np.float64).reshape(-1, 3)
+    if len(ca) != len(ta) or len(cb) != len(tb):
+        raise ValueError(f"classes and translations disagree: {len(ca)}/{len(ta)}, {len(cb)}/{len(tb)}")
+    if not len(ta) or not len(tb):
+        return []
+    d = np.linalg.norm(ta[:, None] - tb[None], axis=-1)  # (A, B)
+    d = np.where(ca[:, None] == cb[None], d, np.inf)
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    out: list[tuple[int, int]] = []
+    for flat in np.argsort(d, axis=None, kind="stable"):
+        i, j = divmod(int(flat), len(tb))
+        if not np.isfinite(d[i, j]):
+            break  # the rest are other-class pairs
+        if i in used_a or j in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(j)
+        out.append((i, j))
+    return sorted(out)
+
+
+@dataclass
+class TrackingPairs:
+    """Tracked predictions paired with their gt objects: one row per (frame, tracked object).
+
+    Attributes:
+        R_pred, R_gt: (N, 3, 3); t_pred, t_gt: (N, 3) metres; s_pred, s_gt: (N, 3) absolute box
+            sizes (metres).
+        categories: (N,) category of each row (the gt object's).
+        handle_visible: (N,) bool, the gt mug handle visibility.
+        frame_ids: (N,) frame of each row.
+        track_ids: (N,) int track id (``track_inst_ids``), -1 where the file has none.
+        status: (N,) ``track_status`` of each row, "" where the file has none.
+        paired_by: (N,) ``"track_inst_ids"`` or ``"nearest"``.
+        n_frames: number of results (images) read.
+        unpaired_pred: ``"frame: prediction i: why"`` for predictions left without a gt object.
+        untracked_gt: number of gt objects without a paired prediction (not tracked there).
+    """
+
+    R_pred: np.ndarray
+    t_pred: np.ndarray
+    s_pred: np.ndarray
+    R_gt: np.ndarray
+    t_gt: np.ndarray
+    s_gt: np.ndarray
+    categories: list[str]
+    handle_visible: np.ndarray
+    frame_ids: list[str]
+    track_ids: np.ndarray
+    status: list[str]
+    paired_by: list[str]
+    n_frames: int = 0
+    unpaired_pred: list[str] = field(default_factory=list)
+    untracked_gt: int = 0
+
+    def __len__(self) -> int:
+        return len(self.R_pred)
+
+    def evaluate(self) -> TrackingReport:
+        """:func:`evaluate_tracking` of the paired rows (ValueError when there are none)."""
+        return evaluate_tracking(
+            self.R_pred, self.t_pred, self.s_pred, self.R_gt, self.t_gt, self.s_gt,
+            self.categories, self.handle_visible,
+        )  # fmt: skip
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready counts of the pairing."""
+        return {
+            "images": self.n_frames,
+            "pairs": len(self),
+            "paired_by_track_inst_ids": sum(p == "track_inst_ids" for p in self.paired_by),
+            "paired_by_nearest": sum(p == "nearest" for p in self.paired_by),
+            "unpaired_predictions": len(self.unpaired_pred),
+            "untracked_gt_objects": self.untracked_gt,
+        }
+
+
+def _ids(extra: Mapping[str, Any], key: str, n: int, where: str) -> np.ndarray | None:
+    if key not in extra:
+        return None
+    a = np.asarray(extra[key]).reshape(-1)
+    if len(a) != n:
+        raise ValueError(f"{where}: {key} has {len(a)} entries for {n} objects")
+    return a.astype(np.int64)
+
+
+def pair_tracking_results(results: Iterable[Mapping[str, Any] | Any]) -> TrackingPairs:
+    """Pair every prediction of per-frame results with its gt object (see the module doc).
+
+    Args:
+        results: results dicts (``results_*.pkl`` contents, e.g. from
+            :func:`catre.data.results.read_raw_results`) or
+            :class:`~catre.data.results.ImageResult` objects. Rows are ordered by frame id
+            (natural order), then prediction index, whatever the input order, so the means are
+            bit-identical however the files were listed.
+
+    Returns:
+        :class:`TrackingPairs` (N rows).
+
+    Raises:
+        ValueError: a file names one track twice in a frame, or a track id's gt object has
+        another class than the prediction (the file contradicts itself).
+    """
+    from ..data.nocs import _natural_key
+    from ..data.results import ImageResult, result_from_dict
+
+    parsed = [r if isinstance(r, ImageResult) else result_from_dict(r) for r in results]
+    names = [
+        r.frame_id or (str(r.source) if r.source is not None else f"image {i}") for i, r in enumerate(parsed)
+    ]
+    order = sorted(range(len(parsed)), key=lambda i: _natural_key(names[i]))  # stable
+    rows: dict[str, list[Any]] = {
+        k: [] for k in ("R", "t", "s", "Rg", "tg", "sg", "cat", "hv", "f", "id", "st", "by")
+    }
+    unpaired: list[str] = []
+    untracked = 0
+    for k in order:
+        r, name = parsed[k], names[k]
+        where = str(r.source) if r.source is not None else name
+        track_ids = _ids(r.extra, "track_inst_ids", len(r.pred), where)
+        gt_ids = _ids(r.extra, "gt_inst_ids", len(r.gt), where)
+        status = list(r.extra.get("track_status", [""] * len(r.pred)))
+        if len(status) != len(r.pred):
+            raise ValueError(f"{where}: track_status has {len(status)} entries for {len(r.pred)} predictions")
+        match: dict[int, int] = {}  # pred index -> gt index
+        by = "track_inst_ids"
+        if track_ids is not None and gt_ids is not None:
+            gt_of = {int(g): j for j, g in enumerate(gt_ids)}
+            if len(gt_of) != len(gt_ids):
+                raise ValueError(f"{where}: gt_inst_ids has duplicates: {gt_ids.tolist()}")
+            if len(set(track_ids.tolist())) != len(track_ids):
+                raise ValueError(f"{where}: track_inst_ids names a track twice: {track_ids.tolist()}")
+            for i, tid in enumerate(track_ids.tolist()):
+                j = gt_of.get(int(tid))
+                if j is None:
+                    unpaired.append(f"{name}: prediction {i}: track {tid} is not a gt instance of the frame")
+                    continue
+                if r.gt[j].category != r.pred[i].category:
+                    raise ValueError(
+                        f"{where}: prediction {i} ({r.pred[i].category}) and its gt instance {tid} "
+                        f"({r.gt[j].category}) disagree on the class"
+                    )
+                match[i] = j
+        else:
+            # no instance ids to go by: the closest gt object of the same class
+            by = "nearest"
+            pairs = match_nearest(
+                [o.category for o in r.pred], np.array([o.t for o in r.pred]).reshape(-1, 3),
+                [o.category for o in r.gt], np.array([o.t for o in r.gt]).reshape(-1, 3),
+            )  # fmt: skip
+            match = dict(pairs)
+            unpaired += [
+                f"{name}: prediction {i}: no gt {o.category} left to pair with"
+                for i, o in enumerate(r.pred)
+                if i not in match
+            ]
+        untracked += len(r.gt) - len(match)
+        for i, j in sorted(match.items()):
+            p, g = r.pred[i], r.gt[j]
+            for key, v in (("R", p.R), ("t", p.t), ("s", p.size), ("Rg", g.R), ("tg", g.t), ("sg", g.size)):
+                rows[key].append(v)
+            rows["cat"].append(g.category)
+            rows["hv"].append(g.handle_visible)
+            rows["f"].append(name)
+            rows["id"].append(int(track_ids[i]) if track_ids is not None else -1)
+            rows["st"].append(str(status[i]))
+            rows["by"].append(by)
+
+    def stack(key: str, tail: tuple[int, ...]) -> np.ndarray:
+        return np.stack(rows[key]) if rows[key] else np.zeros((0, *tail))
+
+    return TrackingPairs(
+        R_pred=stack("R", (3, 3)), t_pred=stack("t", (3,)), s_pred=stack("s", (3,)),
+        R_gt=stack("Rg", (3, 3)), t_gt=stack("tg", (3,)), s_gt=stack("sg", (3,)),
+        categories=rows["cat"], handle_visible=np.array(rows["hv"], dtype=bool),
+        frame_ids=rows["f"], track_ids=np.array(rows["id"], dtype=np.int64), status=rows["st"],
+        paired_by=rows["by"], n_frames=len(parsed), unpaired_pred=unpaired, untracked_gt=untracked,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- table
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("n_frames", "frames", "{:.0f}"),
+    ("miou", "mIoU", "{:.1f}"),
+    ("rot_err_deg", "R err (deg)", "{:.2f}"),
+    ("trans_err_cm", "t err (cm)", "{:.2f}"),
+    ("acc_5deg_5cm", "5°5cm", "{:.1f}"),
+)
+
+
+def tracking_table(
+    report: TrackingReport, per_class: bool = True, fmt: Literal["text", "markdown"] = "text"
+) -> str:
+    """The tracking table: one row per category (``per_class``), then ``overall`` (the mean over
+    the categories, as the papers report it) and ``all frames`` (pooled over every frame)."""
+    if fmt not in ("text", "markdown"):
+        raise ValueError(f"fmt must be 'text' or 'markdown', got {fmt!r}")
+    rows = [*(report.per_class.items() if per_class else ()), ("overall", report.overall)]
+    rows.append(("all frames", report.all_frames))
+    header = ["category", *(c[1] for c in _COLUMNS)]
+    body = [[name, *(f.format(m[k]) for k, _, f in _COLUMNS)] for name, m in rows]
+    if fmt == "markdown":
+        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body]) + "\n"
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+
+    def line(r: list[str]) -> str:
+        return "  ".join(
+            c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))
+        )
+
+    out = [line(header), "-" * len(line(header)), *(line(r) for r in body)]
+    return "\n".join(out) + "\n"
