@@ -163,7 +163,9 @@ class Refiner:
         chunk_size: objects per forward pass (default: about 4096 points per chunk, the fastest
             on a CPU); any batch size works, larger batches are processed in chunks.
         seed: seed of the point resampling, so a call is reproducible.
-        compile: compile the network with ``torch.compile`` (first call is slow).
+        compile: compile the network with ``torch.compile`` (first call per batch shape is
+            slow). On a GPU this uses inductor's ``"reduce-overhead"`` mode, which replays each
+            batch shape as a CUDA graph (no per-kernel launch cost at batch 1).
     """
 
     def __init__(
@@ -198,7 +200,8 @@ class Refiner:
             # Measured no faster than eager on the 2-core CPU here; meant for GPUs.
             if self._net is self.model:
                 self._net = copy.deepcopy(self.model)
-            self._net.forward = torch.compile(self._net.forward, dynamic=False)
+            mode = "reduce-overhead" if self.device.type == "cuda" else None
+            self._net.forward = torch.compile(self._net.forward, dynamic=False, mode=mode)
 
     # -- constructors ---------------------------------------------------------------------------
     @classmethod
