@@ -2,14 +2,14 @@
 
 Usage (the sets used for the shipped parameters)::
 
-    catre synth --out /tmp/calib200 --scenes 200 --seed 100 --workers 8
-    catre synth --out /tmp/calib200b --scenes 200 --seed 101 --workers 8
-    python scripts/calibrate_profiles.py --data /tmp/calib200 /tmp/calib200b --seeds 0
+    for s in 100 101 102 103; do catre synth --out /tmp/calib$s --scenes 200 --seed $s; done
+    python scripts/calibrate_profiles.py --data /tmp/calib10{0,1,2,3} --seeds 0 1
 
-Use a large calibration set: the VOC-style AP of the NOCS protocol is biased upwards on small
-sets (on 40-frame chunks of the 200-frame set, the SPD profile reads about 2 points higher in
-IoU75 / 5°2cm / 5° than on all 200 frames, with a chunk-to-chunk std of up to 6 points), and
-REAL275's test set has 2,754 frames.
+Each set is scored on its own and the scores are averaged: the VOC-style AP of the NOCS protocol
+reads higher on small sets (about 2 points on 200 frames compared with 400, and a set-to-set std
+of 1-2 points on 200 frames), so the fit targets the expected score on a test set of the size of
+the calibration sets. Use several sets of the size of the test set you will report on (the
+model card's is 200 scenes); REAL275's test set has 2,754 frames.
 
 For each profile the free parameters (good/bad rotation, translation and size stds, the bad
 fraction) are fitted so that ``evaluate_nocs`` of the perturbed ground truth, averaged over the
@@ -72,43 +72,47 @@ TARGETS: dict[str, dict[str, tuple[float, float]]] = {
 }
 
 
-def load_annotations(*roots: str) -> list[tuple[str, list]]:
-    """``[(frame_id, gt objects)]`` of NOCS-layout sets (labels only). With several sets the ids
-    get the set's index as a prefix, so that equal frame ids do not share perturbation draws."""
-    out = []
-    for i, root in enumerate(roots):
-        pre = f"set{i}/" if len(roots) > 1 else ""
-        out += [(pre + fid, nocs.read_annotations(root, fid)) for fid in nocs.list_frames(root)]
-    return out
+def load_annotations(*roots: str) -> list[list[tuple[str, list]]]:
+    """One ``[(frame_id, gt objects)]`` list per NOCS-layout set (labels only). The frame ids get
+    the set's index as a prefix, so that equal frame ids of two sets do not share draws."""
+    return [
+        [(f"set{i}/{fid}", nocs.read_annotations(root, fid)) for fid in nocs.list_frames(root)]
+        for i, root in enumerate(roots)
+    ]
 
 
-def _one_seed(frames: list[tuple[str, list]], profile: NoiseProfile, seed: int) -> dict[str, float]:
-    raw = []
-    for fid, gt in frames:
-        pred = perturb_objects(gt, profile, seed, fid)
-        raw.append(result_to_dict(ImageResult(gt=gt, pred=pred, image_path=fid)))
-    s = evaluate_nocs(raw).summary()
-    return {k: v for k, v in s.items() if k != "per_class"}
+def _one_seed(sets: list[list[tuple[str, list]]], profile: NoiseProfile, seed: int) -> dict[str, float]:
+    """Mean over the sets of the summary of each set scored on its own (the AP of a set depends
+    on its size, so this is the expected score on a test set of that size)."""
+    runs = []
+    for frames in sets:
+        raw = []
+        for fid, gt in frames:
+            pred = perturb_objects(gt, profile, seed, fid)
+            raw.append(result_to_dict(ImageResult(gt=gt, pred=pred, image_path=fid)))
+        s = evaluate_nocs(raw).summary()
+        runs.append({k: v for k, v in s.items() if k != "per_class"})
+    return {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
 
 
-_FRAMES: list[tuple[str, list]] = []
+_SETS: list[list[tuple[str, list]]] = []
 
 
-def _init(frames: list[tuple[str, list]]) -> None:
-    _FRAMES[:] = frames
+def _init(sets: list[list[tuple[str, list]]]) -> None:
+    _SETS[:] = sets
 
 
 def _worker(args: tuple[NoiseProfile, int]) -> dict[str, float]:
-    return _one_seed(_FRAMES, *args)
+    return _one_seed(_SETS, *args)
 
 
 def evaluate_profile(
-    frames: list[tuple[str, list]], profile: NoiseProfile, seeds: list[int], pool: Executor | None = None
+    sets: list[list[tuple[str, list]]], profile: NoiseProfile, seeds: list[int], pool: Executor | None = None
 ) -> dict[str, float]:
-    """Mean ``evaluate_nocs`` summary (percent) of ``profile`` over the perturbation ``seeds``
-    (one process per seed with ``pool``, whose workers hold ``frames``)."""
+    """Mean ``evaluate_nocs`` summary (percent) of ``profile`` over the sets and the perturbation
+    ``seeds`` (one process per seed with ``pool``, whose workers hold ``sets``)."""
     if pool is None:
-        runs = [_one_seed(frames, profile, s) for s in seeds]
+        runs = [_one_seed(sets, profile, s) for s in seeds]
     else:
         runs = list(pool.map(_worker, [(profile, s) for s in seeds]))
     return {k: float(np.mean([r[k] for r in runs])) for k in runs[0]}
@@ -209,8 +213,9 @@ def main() -> None:
     ap.add_argument("--fit-spread", action="store_true", help="also fit error_spread (else kept)")
     args = ap.parse_args()
     frames = load_annotations(*args.data)
-    n_obj = sum(len(g) for _, g in frames)
-    print(f"calibration set {args.data}: {len(frames)} frames, {n_obj} objects; seeds {args.seeds}")
+    n_img = [len(f) for f in frames]
+    n_obj = sum(len(g) for f in frames for _, g in f)
+    print(f"calibration sets {args.data}: {n_img} frames, {n_obj} objects; seeds {args.seeds}")
     rng = np.random.default_rng(0)
     with ProcessPoolExecutor(len(args.seeds), initializer=_init, initargs=(frames,)) as pool:
         for name in args.profiles:

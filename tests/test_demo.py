@@ -16,3 +16,8 @@ def test_demo_random_weights(tmp_path, capsys) -> None:
     assert "->" in text
     with Image.open(out) as im:
         assert im.size == (640, 480)
+
+
+def test_demo_rejects_non_image_out(tmp_path, capsys) -> None:
+    assert main(["demo", "--random-weights", "--out", str(tmp_path / "demo")]) == 1
+    assert "--out must name a .png or .jpg image" in capsys.readouterr().err

@@ -77,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--category {bad[0]!r} is not one of {CATEGORIES}")
     if args.scene < 1:
         raise ValueError(f"--scene must be >= 1, got {args.scene}")
+    if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"--out must name a .png or .jpg image, got {args.out!r}")
     tic = time.perf_counter()
     cfg = SynthConfig(categories=cats, min_objects=3, max_objects=5)
     scene = make_scene(args.seed, args.scene, cfg)

@@ -113,38 +113,40 @@ class NoiseProfile:
             raise ValueError("NoiseProfile: ray_factor must be > 0; score_noise, mask_px, error_spread >= 0")
 
 
-# Calibrated with scripts/calibrate_profiles.py on `catre synth --scenes 200 --seed 100` plus
-# `--scenes 200 --seed 101` (400 frames, 1395 objects), perturbation seed 0, fitting the good/bad
-# stds and the bad fraction (and error_spread for NOCS) by weighted least squares on the spec §6
-# rows (weight 1 on the numbers below, 0.3 on the rest of the row). Reached on that set (target):
-#   nocs:        IoU75 9.0 (9.0), 5°2cm 6.8 (7.3), 5° 11.1 (10.8), 2cm 37.8 (37.8), 5°5cm 9.9 (9.9)
-#   spd:         IoU75 26.9 (27.0), 5°2cm 20.0 (19.1), 5° 24.4 (23.8), 2cm 68.6 (68.6)
-#   dualposenet: IoU75 31.4 (31.4), 5°2cm 28.0 (29.3), 5°5cm 35.0 (35.9), and the chosen
-#                5° 36.8 (38.5), 2cm 65.3 (66.0)
-# The AP reads higher on small test sets (see the calibration script): expect ~+2 points on 200
-# frames and more, with several points of seed-to-seed spread, on 40. The three estimators all
-# start from the same Mask R-CNN detections on REAL275, hence one miss rate, mask noise and
-# handle-flag error for all (not fitted: the pose metrics barely see them).
+# Calibrated with scripts/calibrate_profiles.py on four 200-scene sets (`catre synth --scenes 200
+# --seed 100..103`, 800 frames, 2819 objects), each set scored on its own and the scores averaged
+# (the AP of a set depends on its size, so this is the expected score on a 200-frame test set),
+# fitting the good/bad stds and the bad fraction (and error_spread for NOCS) by weighted least
+# squares on the spec §6 rows (weight 1 on the numbers below, 0.3 on the rest of the row).
+# Mean over the four sets reached (target):
+#   nocs (seed 2):       IoU75 9.0 (9.0), 5°2cm 7.0 (7.3), 5° 11.0 (10.8), 2cm 37.9 (37.8)
+#   spd (seeds 0, 1):    IoU75 27.0 (27.0), 5°2cm 19.9 (19.1), 5° 24.1 (23.8), 2cm 68.5 (68.6)
+#   dualposenet (seed 0, fitted earlier on two of the sets, unchanged): IoU75 31.8 (31.4),
+#                        5°2cm 29.5 (29.3), 5°5cm 36.0 (35.9), the chosen 5° 37.3 (38.5), 2cm 67.5 (66.0)
+# One 200-frame set differs from that mean by 1-3 points (set-to-set and seed-to-seed spread of
+# the AP; 40-frame sets spread more). The three estimators all start from the same Mask R-CNN
+# detections on REAL275, hence one miss rate, mask noise and handle-flag error for all (not
+# fitted: the pose metrics barely see them).
 PROFILES: dict[str, NoiseProfile] = {
     "nocs": NoiseProfile(
         name="nocs",
         miss_rate=0.05,
         p_bad=0.344,
-        rot_deg=(22.17, 51.06),
-        trans_cm=(0.715, 3.030),
+        rot_deg=(20.58, 48.52),
+        trans_cm=(0.790, 3.779),
         ray_factor=2.0,
-        size_rel=(0.1699, 0.7346),
-        error_spread=0.460,
+        size_rel=(0.2032, 0.8977),
+        error_spread=0.472,
         note="calibrated to NOCS (init) on REAL275, spec §6",
     ),
     "spd": NoiseProfile(
         name="spd",
         miss_rate=0.05,
-        p_bad=0.192,
-        rot_deg=(9.83, 71.71),
-        trans_cm=(0.523, 2.901),
+        p_bad=0.191,
+        rot_deg=(10.03, 75.04),
+        trans_cm=(0.533, 2.933),
         ray_factor=2.0,
-        size_rel=(0.1259, 0.1357),
+        size_rel=(0.1277, 0.1370),
         note="calibrated to SPD (init) on REAL275, spec §6",
     ),
     "dualposenet": NoiseProfile(
