@@ -120,6 +120,26 @@ def test_catre_checkpoint_round_trip_is_atomic(tmp_path):
         assert torch.equal(a, b), k
 
 
+def test_training_state_loads_as_a_model(tmp_path):
+    """``--ckpt RUN/last.pt`` works: a training state (optimizer and all) gives its model."""
+    from catre.train.config import TrainConfig
+    from catre.train.trainer import Trainer
+
+    cfg = TrainConfig()
+    model = catre.build_model("catre", n_obs=32, n_prior=32)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    trainer = Trainer.__new__(Trainer)  # only _save is exercised: no data set needed
+    trainer.cfg, trainer.out = cfg, tmp_path / "run"
+    trainer.out.mkdir()
+    trainer.dist = type("D", (), {"main": True})()
+    trainer._save(model, opt, sched, 7, 10, model.config)
+    loaded, payload = load_checkpoint(trainer.out / "last.pt")
+    assert payload["step"] == 7 and loaded.config == model.config
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+
+
 def test_half_precision_storage_loads_as_fp32(tmp_path):
     model = catre.build_model("catre", n_obs=32, n_prior=32)
     path = save_checkpoint(tmp_path / "m16.pt", model, half=True)

@@ -80,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise ValueError(f"--out must name a .png or .jpg image, got {args.out!r}")
     tic = time.perf_counter()
-    cfg = SynthConfig(categories=cats, min_objects=3, max_objects=5)
+    # A view of the whole table, as in REAL275's test scenes: from 0.7-1.1 m the objects stay in
+    # the picture (the training scenes also come as close as 0.4 m, cutting objects at the border).
+    cfg = SynthConfig(categories=cats, min_objects=3, max_objects=5, distance_range=(0.7, 1.1))
     scene = make_scene(args.seed, args.scene, cfg)
     frame = render_frame(scene, 0, args.seed, cfg)
     lab = frame.label

@@ -140,10 +140,18 @@ def save_checkpoint(
     return atomic_save(payload, path)
 
 
+#: Format tag of the training states written by :class:`catre.train.trainer.Trainer`.
+TRAIN_STATE_FORMAT = "catre-train-state"
+
+
 def load_checkpoint(path: str | os.PathLike) -> tuple[CATRE, dict[str, Any]]:
-    """Load a catre checkpoint; returns ``(model in eval mode, the whole payload)``."""
+    """Load a catre checkpoint; returns ``(model in eval mode, the whole payload)``.
+
+    Accepts model checkpoints (:func:`save_checkpoint`, ``catre convert-official``) and the
+    training states ``catre train`` writes (``RUN/last.pt``; the optimizer state is ignored).
+    """
     obj = read_torch_file(path)
-    if not isinstance(obj, Mapping) or obj.get("format") != FORMAT:
+    if not isinstance(obj, Mapping) or obj.get("format") not in (FORMAT, TRAIN_STATE_FORMAT):
         raise CheckpointError(
             f"{path} is not a catre checkpoint (no format tag {FORMAT!r}); for the released CATRE "
             "weights use Refiner.from_official or `catre convert-official`"

@@ -33,7 +33,7 @@ from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
 from ..geometry.rotations import geodesic_angle_torch
 from ..geometry.symmetry import symmetric_angle_torch
 from ..model.catre import CATRE, Pose
-from ..model.checkpoint import atomic_save, load_checkpoint, read_torch_file
+from ..model.checkpoint import TRAIN_STATE_FORMAT, atomic_save, load_checkpoint, read_torch_file
 from ..model.config import get_config
 from .augment import DepthAugment, augment_batch
 from .config import SplitSection, TrainConfig
@@ -443,7 +443,7 @@ class Trainer:
             return
         atomic_save(
             {
-                "format": "catre-train-state", "version": 1, "step": step, "total_steps": total,
+                "format": TRAIN_STATE_FORMAT, "version": 1, "step": step, "total_steps": total,
                 "config": model_cfg.to_dict(), "model": net.state_dict(), "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(), "train_config": self.cfg.to_dict(),
             },
