@@ -43,6 +43,9 @@ def main() -> None:
     src.add_argument("--ckpt")
     src.add_argument("--official")
     ap.add_argument("--no-icp", action="store_true", help="skip the ICP baseline (no Open3D)")
+    ap.add_argument(
+        "--refine-only", action="store_true", help="reuse OUT's init and baselines, run CATRE only"
+    )
     args = ap.parse_args()
     out = Path(args.out)
     model = ["--ckpt", args.ckpt] if args.ckpt else (["--official", args.official] if args.official else [])
@@ -51,14 +54,21 @@ def main() -> None:
     if not (data / "intrinsics.json").is_file():
         timings["synth_s"] = _run("synth", "--out", str(data), "--scenes", str(args.scenes), "--seed",
                                   str(args.seed), "--workers", "2")  # fmt: skip
-    _run("perturb", "--data", str(data), "--profile", "spd", "--seed", "0", "--out", str(init), "--overwrite")
-    _run("baseline", "none", "--init", str(init), "--out", str(out / "none"))
     rows = {"init (SPD profile)": out / "none"}
     if not args.no_icp:
-        timings["icp_s"] = _run(
-            "baseline", "icp", "--data", str(data), "--init", str(init), "--out", str(out / "icp")
-        )
         rows["ICP (point-to-point)"] = out / "icp"
+    if args.refine_only:
+        missing = [str(p) for p in (init, *rows.values()) if not p.is_dir()]
+        if missing:
+            raise SystemExit(f"--refine-only: run once without it first ({', '.join(missing)} missing)")
+    else:
+        _run("perturb", "--data", str(data), "--profile", "spd", "--seed", "0", "--out", str(init),
+             "--overwrite")  # fmt: skip
+        _run("baseline", "none", "--init", str(init), "--out", str(out / "none"))
+        if not args.no_icp:
+            timings["icp_s"] = _run(
+                "baseline", "icp", "--data", str(data), "--init", str(init), "--out", str(out / "icp")
+            )
     timings["refine_s"] = _run(
         "refine", "--data", str(data), "--init", str(init), "--out", str(out / "catre"), *model
     )
