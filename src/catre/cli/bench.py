@@ -23,6 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train-batch", type=int, default=16)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--compile", action="store_true", help="torch.compile catre paths (CUDA graphs on GPU)")
     p.add_argument("--json", metavar="OUT", default="bench.json", help="JSON report (default: bench.json)")
     p.set_defaults(func=run)
 
@@ -45,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         net, config_name, weights, batches=args.batches, paths=args.paths, iters=args.iters,
         warmup=args.warmup, repeats=args.repeats, train=not args.no_train, train_batch=args.train_batch,
         device=args.device, threads=args.threads, progress=lambda m: print(f"  ... {m}", file=sys.stderr),
+        compile=args.compile,
     )  # fmt: skip
     print(format_table(res))
     if args.json:

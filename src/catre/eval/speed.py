@@ -133,6 +133,9 @@ def _inference_worker(job: dict[str, Any]) -> dict[str, Any]:
             return net.refine(obs, prior, *pose, iters=iters)
     else:
         chunk = job.get("chunk") or auto_chunk(cfg)  # as catre.Refiner does
+        if job.get("compile"):  # as Refiner(compile=True): CUDA graphs on a GPU
+            mode = "reduce-overhead" if device.type == "cuda" else None
+            net.forward = torch.compile(net.forward, dynamic=False, mode=mode)
 
         def run() -> Any:
             return net.iterate(obs, prior, pose, iters=iters, chunk=chunk)
@@ -264,8 +267,13 @@ def run_benchmark(
     threads: int | None = None,
     accuracy_objects: int = 64,
     progress: Callable[[str], None] | None = None,
+    compile: bool = False,
 ) -> BenchResult:
-    """Measure everything ``catre bench`` reports (see the module docstring)."""
+    """Measure everything ``catre bench`` reports (see the module docstring).
+
+    ``compile``: time catre's fp32 / bf16 paths under ``torch.compile`` (``reduce-overhead``, i.e.
+    CUDA graphs, on a GPU); warm-up runs absorb the compilation. The reference stays eager.
+    """
     say = progress or (lambda _msg: None)
     dev = torch.device(device)
     threads = threads or torch.get_num_threads()
@@ -287,7 +295,7 @@ def run_benchmark(
         state_file = os.path.join(tmp, "state.pt")
         torch.save(net.state_dict(), state_file)
         base = {"config": cfg.to_dict(), "state_file": state_file, "threads": threads, "device": device,
-                "iters": iters, "warmup": warmup, "repeats": repeats}  # fmt: skip
+                "iters": iters, "warmup": warmup, "repeats": repeats, "compile": compile}  # fmt: skip
         if "reference" in paths and not _reference_compatible(cfg):
             say("the reference twin supports the paper's architecture only: skipping it")
             paths = [p for p in paths if p != "reference"]
@@ -304,6 +312,7 @@ def run_benchmark(
                 peak = res.peak_tflops["bf16" if path == "bf16" else "fp32"] * 1e12
                 res.inference.append({
                     "path": path, "batch": B, "seconds": r["seconds"],
+                    "compiled": bool(compile and path != "reference"),
                     "ms_per_object": 1e3 * r["seconds"] / B, "objects_per_s": ops,
                     "gflops_executed": flops * ops / 1e9, "fraction_of_peak": flops * ops / peak,
                     "gflops_nominal": res.gflop_per_object_reference * ops,
@@ -364,8 +373,9 @@ def format_table(res: BenchResult) -> str:
     ]
     for e in res.inference:
         xr = f"{e['x_reference']:.1f}" if "x_reference" in e else "-"
+        name = e["path"] + ("+c" if e.get("compiled") else "")  # +c: under torch.compile
         lines.append(
-            f"{e['path']:<10} {e['batch']:>5} {e['ms_per_object']:>10.1f} {e['objects_per_s']:>10.1f} "
+            f"{name:<10} {e['batch']:>5} {e['ms_per_object']:>10.1f} {e['objects_per_s']:>10.1f} "
             f"{xr:>7} {e['gflops_executed']:>8.0f} {100 * e['fraction_of_peak']:>6.1f}% "
             f"{e['peak_rss_mb']:>7.0f}"
         )
