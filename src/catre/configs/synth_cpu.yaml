@@ -23,7 +23,7 @@ data:
 optim:
   batch_size: 16
   epochs: 8
-  max_steps: 2000  # the shipped run stopped at step 1889 (time budget), see MODEL_CARD.md
+  max_steps: 5400  # the shipped run stopped at step 5176 (time budget), see MODEL_CARD.md
   iters: 4
   iters_warmup_epochs: 1
   lr: 1.0e-4

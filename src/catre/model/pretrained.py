@@ -24,9 +24,9 @@ REGISTRY: dict[str, PretrainedEntry] = {
     "catre_synth_256": PretrainedEntry(
         name="catre_synth_256",
         filename="catre_synth_256.pt",
-        sha256="6a74441a9b85e6458ef40245b9734f871aad79fb72af2763b3cee8c4571744a2",
+        sha256="b5322a461898fb4ab2d32977ff9d002095d08182cf77040e86cdcba584a7c12b",
         description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes "
-        "(configs/synth_cpu.yaml), 1889 steps of batch 16 on a 2-core CPU; fp16 storage",
+        "(configs/synth_cpu.yaml), 5176 steps of batch 16 on a 2-core CPU; fp16 storage",
     ),
 }
 DEFAULT: str | None = "catre_synth_256"
