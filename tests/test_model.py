@@ -210,3 +210,23 @@ def test_chunked_iterations_equal_whole_batch():
     for a, b in zip(whole, chunked, strict=True):
         for x, y in zip(a, b, strict=True):
             torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)  # GEMM blocking differs
+
+
+def test_bf16_copy_keeps_transforms_in_fp32() -> None:
+    """The T-Nets return I + fc3(g): in bf16 that sum is rounded to steps of 2^-8 near 1."""
+    from catre.model.catre import bf16_copy
+
+    torch.manual_seed(0)
+    net = build_model("catre", n_obs=64, n_prior=64).eval()
+    fast = bf16_copy(net)
+    x = torch.randn(2, 64, 3) * 0.05
+    for name in ("stn", "fstn"):
+        assert getattr(fast.pcl_net, name).fc3.weight.dtype == torch.float32
+    with torch.no_grad():
+        T = fast.pcl_net.stn(x)
+        T_ref = net.pcl_net.stn(x)
+    assert T.dtype == torch.float32
+    off = (T - torch.eye(3)).abs()
+    steps = off[off > 0] / 2**-8  # bf16 near 1 can only represent whole steps of 2^-8
+    assert not torch.allclose(steps, steps.round())
+    torch.testing.assert_close(T, T_ref, atol=5e-3, rtol=0)

@@ -179,13 +179,17 @@ class CATRE(nn.Module):
 
 def bf16_copy(net: CATRE) -> CATRE:
     """A copy of ``net`` for bf16 inference: bf16 weights except the first layer of each
-    encoder and T-Net (they see raw coordinates, which bf16 would round to ~0.4 mm) and the tiny
-    TS-Head (its deltas and the initial size keep fp32 resolution)."""
+    encoder and of the input T-Net (they see raw coordinates, which bf16 would round to ~0.4 mm),
+    the last layer of each T-Net (its output is added to the identity) and the tiny TS-Head (its
+    deltas and the initial size keep fp32 resolution)."""
     out = copy.deepcopy(net).to(torch.bfloat16)
     for enc in (out.pcl_net, out.prior_net):
         if enc is None:
             continue
         enc.conv1.float()
+        for tnet in (enc.stn, enc.fstn):
+            if tnet is not None:
+                tnet.fc3.float()  # the transform is I + fc3: bf16 would round it to 2^-8 steps
         if enc.stn is not None:
             enc.stn.conv1.float()
     out.ts_head.float()

@@ -49,8 +49,8 @@ class RotBranch(nn.Module):
         conv0 = self.layers[0]
         w = conv0.matrix
         w_glob, w_point = w[:, : self.global_dim], w[:, self.global_dim :]
-        seg_bias = F.linear(glob, w_glob, conv0.bias)  # (B, S, F): the global part, once per segment
-        h = F.linear(point, w_point)  # (B, N, F)
+        seg_bias = F.linear(glob.to(w.dtype), w_glob, conv0.bias)  # (B, S, F): global part, once per segment
+        h = F.linear(point.to(w.dtype), w_point)  # (B, N, F)
         start = 0
         for i, n in enumerate(sizes):  # in place: linear's backward does not need its output
             h[:, start : start + n] += seg_bias[:, i : i + 1]

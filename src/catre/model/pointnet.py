@@ -38,7 +38,9 @@ class TNet(nn.Module):
         g = F.relu(self.conv3(h, with_bias=False).amax(dim=1) + self.conv3.bias)  # (B, 1024)
         g = F.relu(self.fc1(g))
         g = F.relu(self.fc2(g))
-        return (self.fc3(g) + self.identity).reshape(-1, self.k, self.k)
+        # fc3 and the identity stay fp32 in a bf16 network: bf16 rounds 1 + d to steps of 2^-8.
+        dt = self.fc3.weight.dtype
+        return (self.fc3(g.to(dt)) + self.identity.to(dt)).reshape(-1, self.k, self.k)
 
 
 class PointNetEncoder(nn.Module):
@@ -69,11 +71,11 @@ class PointNetEncoder(nn.Module):
             h = F.relu(torch.baddbmm(self.conv1.bias, x.to(w1.dtype), w1))
         else:
             h = F.relu(self.conv1(x.to(self.conv1.weight.dtype)))
-        h = h.to(self.conv2.weight.dtype)
         if self.fstn is not None:
-            h = torch.bmm(h, self.fstn(h).to(h.dtype))
-        point = h  # (B, N, 64)
-        h = F.relu(self.conv2(h))
+            T64 = self.fstn(h)  # fp32 even in a bf16 network (see TNet), and so is h @ T64
+            h = torch.bmm(h.to(T64.dtype), T64)
+        point = h  # (B, N, 64), in the first layer's dtype
+        h = F.relu(self.conv2(h.to(self.conv2.weight.dtype)))
         h = F.relu(self.conv3(h))
         glob = self.conv4(h, with_bias=False).amax(dim=1) + self.conv4.bias  # (B, 1024)
         return point, glob
