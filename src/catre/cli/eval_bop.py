@@ -48,25 +48,29 @@ def add_bop_parser(protocols: argparse._SubParsersAction) -> None:
 
 def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[int, Any]:
     """The evaluation's view of each needed object, in mm."""
+    import numpy as np
+
     from catre.data.bop import load_bop_mesh, load_bop_model, load_models_info
+    from catre.data.io import load_json
     from catre.eval.bop import symmetry_transformations
     from catre.eval.bop_protocol import BopObjectModel
 
     info_p = models_dir / "models_info.json"
     infos = load_models_info(info_p)  # validates; the raw entries keep BOP's mm for the symmetries
-    raw = {int(k): v for k, v in json.loads(info_p.read_text()).items()}
+    raw = {int(k): v for k, v in load_json(info_p, "BOP file").items()}
     missing = sorted(obj_ids - set(infos))
     if missing:
         raise ValueError(f"{info_p}: no entry for obj_id(s) {missing}, which have ground truth")
     out = {}
     for oid in sorted(obj_ids):
         ply = models_dir / f"obj_{oid:06d}.ply"
+        mesh = load_bop_mesh(ply, unit_scale=1.0) if with_mesh else None  # the file is read once
         out[oid] = BopObjectModel(
             oid,
-            load_bop_model(ply, unit_scale=1.0),
+            np.asarray(mesh.vertices) if mesh is not None else load_bop_model(ply, unit_scale=1.0),
             symmetry_transformations(raw[oid]),
             infos[oid].diameter * 1000.0,
-            load_bop_mesh(ply, unit_scale=1.0) if with_mesh else None,
+            mesh,
         )
     return out
 

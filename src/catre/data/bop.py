@@ -17,7 +17,6 @@ Results files (the BOP19 CSV) and target lists are read and written by :mod:`cat
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from PIL import Image, UnidentifiedImageError
 from ..geometry.rotations import is_rotation
 from .camera import Intrinsics
 from .depth import load_depth
+from .io import load_json
 from .nocs import ROTATION_ATOL
 from .types import Frame, ObjectAnnotation, ReadReport
 
@@ -60,12 +60,7 @@ _INFO_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z
 
 
 def _load_json(path: Path) -> Any:
-    if not path.is_file():
-        raise FileNotFoundError(f"BOP file not found: {path}")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from exc
+    return load_json(path, "BOP file")
 
 
 def _int_keys(d: Any, path: Path) -> dict[int, Any]:
@@ -158,18 +153,22 @@ def load_models_info(path: str | os.PathLike[str]) -> dict[int, BopModelInfo]:
     return out
 
 
-def load_bop_model(path: str | os.PathLike[str], unit_scale: float = _MM) -> np.ndarray:
-    """Vertices of a BOP model PLY -> ``(V, 3)`` float64 in metres (mm * ``unit_scale``)."""
+def _read_ply(p: Path) -> Any:
+    """The trimesh object of a model file (mesh or point cloud), errors naming the file."""
     import trimesh  # heavy import, only needed here
 
-    p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"model file not found: {p}")
     try:
-        mesh = trimesh.load(p, process=False, force="mesh")
+        return trimesh.load(p, process=False, force="mesh")
     except Exception as exc:
         raise ValueError(f"model file {p} cannot be read: {exc}") from exc
-    v = np.asarray(mesh.vertices, dtype=np.float64)
+
+
+def load_bop_model(path: str | os.PathLike[str], unit_scale: float = _MM) -> np.ndarray:
+    """Vertices of a BOP model PLY -> ``(V, 3)`` float64 in metres (mm * ``unit_scale``)."""
+    p = Path(path)
+    v = np.asarray(_read_ply(p).vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
         raise ValueError(f"model file {p} has no vertices")
     return v * unit_scale
@@ -184,12 +183,7 @@ def load_bop_mesh(path: str | os.PathLike[str], unit_scale: float = _MM) -> trim
     import trimesh  # heavy import, only needed here
 
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"model file not found: {p}")
-    try:
-        mesh = trimesh.load(p, process=False, force="mesh")
-    except Exception as exc:
-        raise ValueError(f"model file {p} cannot be read: {exc}") from exc
+    mesh = _read_ply(p)
     if len(getattr(mesh, "vertices", [])) == 0 or len(getattr(mesh, "faces", [])) == 0:
         raise ValueError(f"model file {p} has no triangles (a mesh is needed)")
     return trimesh.Trimesh(np.asarray(mesh.vertices, np.float64) * unit_scale, mesh.faces, process=False)

@@ -16,7 +16,6 @@ Targets (``test_targets_bop19.json``): a list of ``{"scene_id", "im_id", "obj_id
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Iterable, Mapping
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.rotations import is_rotation
+from .io import load_json
 from .nocs import ROTATION_ATOL
 
 __all__ = [
@@ -212,12 +212,7 @@ def read_bop_targets(path: str | os.PathLike[str]) -> list[BopTarget]:
             (naming the file and the entry), or a repeated (image, obj_id).
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"BOP targets file not found: {p}")
-    try:
-        raw = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{p} is not valid JSON: {exc}") from exc
+    raw = load_json(p, "BOP targets file")
     if not isinstance(raw, list):
         raise ValueError(f"{p}: expected a JSON list of targets, got {type(raw).__name__}")
     out: list[BopTarget] = []

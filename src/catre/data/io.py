@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 from pathlib import Path
@@ -28,3 +29,18 @@ def load_pickle(path: str | os.PathLike[str]) -> Any:
             raise ValueError(f"{p} cannot be unpickled: {exc}") from exc
     except Exception as exc:  # pickle raises many types (EOFError, UnpicklingError, ...)
         raise ValueError(f"{p} cannot be unpickled: {type(exc).__name__}: {exc}") from exc
+
+
+def load_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
+    """Parse the JSON file ``path``.
+
+    Raises:
+        FileNotFoundError: ``"{what} not found: {path}"``; ValueError: the file is not valid JSON.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{what} not found: {p}")
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{p} is not valid JSON: {exc}") from exc

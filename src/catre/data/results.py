@@ -34,7 +34,7 @@ from pycocotools import mask as mask_utils
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from ..geometry.transforms import pose_from_srt
-from .io import load_pickle
+from .io import load_json, load_pickle
 from .nocs import ROTATION_ATOL, _natural_key
 from .types import ObjectAnnotation, ReadReport
 
@@ -471,12 +471,7 @@ def read_init_json(
         rotation beyond ``rot_atol``, non-positive sizes, bad RLE, unknown obj_id).
     """
     p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"init pose file not found: {p}")
-    try:
-        data = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{p} is not valid JSON: {exc}") from exc
+    data = load_json(p, "init pose file")
     if not isinstance(data, Mapping):
         raise ValueError(f"{p}: expected a JSON object mapping frame ids to lists, got {type(data).__name__}")
     cats = dict(categories) if categories is not None else {i + 1: c for i, c in enumerate(CATEGORIES)}
