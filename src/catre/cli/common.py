@@ -27,3 +27,35 @@ def load_model(args: argparse.Namespace) -> CATRE:
     if getattr(args, "random_weights", False):
         return build_model(args.config).eval()
     return load_pretrained()
+
+
+def print_run_summary(
+    unit: str,
+    broken: dict[str, str],
+    n_without_init: int,
+    source: object,
+    n_obj: int,
+    t_refine: float,
+    done: int,
+    wall: float,
+    iters: int,
+    device: object,
+    precision: str,
+) -> None:
+    """The end-of-run lines of ``catre refine``: broken inputs, uncovered inputs, speed.
+
+    ``unit`` names what a row of the data is ("frame" for NOCS, "image" for BOP).
+    """
+    if broken:
+        print(f"skipped {len(broken)} broken {unit}(s):")
+        for fid, msg in list(broken.items())[:20]:
+            print(f"  {fid}: {msg}")
+        if len(broken) > 20:
+            print(f"  ... and {len(broken) - 20} more")
+    if n_without_init > 0:
+        print(f"{n_without_init} {unit}(s) of {source} have no init and were not written")
+    rate = n_obj / t_refine if t_refine > 0 else float("nan")
+    print(
+        f"speed: {rate:.1f} objects/s (observation + refinement, {iters} iterations, {device}, "
+        f"{precision}); {done / wall:.2f} {unit}s/s including file I/O"
+    )

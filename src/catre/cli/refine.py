@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_model_args
+from .common import add_model_args, print_run_summary
 
 #: 2D IoU a prediction's box needs with a gt instance's mask box to borrow that mask.
 MIN_BOX_IOU = 0.5
@@ -349,15 +349,6 @@ def run(args: argparse.Namespace) -> int:
         f"refined {n_obj - n_failed} objects in {done} frames -> {out_dir} "
         f"({n_failed} objects not refined (observation failed / diverged): kept at init, refine_ok=False)"
     )
-    if broken:
-        print(f"skipped {len(broken)} broken frame(s):")
-        for fid, msg in list(broken.items())[:20]:
-            print(f"  {fid}: {msg}")
-    if n_data > done + len(broken):
-        print(f"{n_data - done - len(broken)} frame(s) of {data} have no init and were not written")
-    rate = n_obj / t_refine if t_refine > 0 else float("nan")
-    print(
-        f"speed: {rate:.1f} objects/s (observation + refinement, {iters} iterations, {ref.device}, "
-        f"{args.precision}); {done / wall:.2f} frames/s including file I/O"
-    )
+    print_run_summary("frame", broken, n_data - done - len(broken), data, n_obj, t_refine, done, wall,
+                      iters, ref.device, args.precision)  # fmt: skip
     return 1 if done == 0 else 0

@@ -126,7 +126,7 @@ def run_bop(args: argparse.Namespace) -> int:
     from catre.data.types import ReadReport
     from catre.viz.draw import annotate
 
-    from .common import load_model
+    from .common import load_model, print_run_summary
 
     prior = args.prior or "instance"
     if args.iters is not None and args.iters < 1:
@@ -299,19 +299,10 @@ def run_bop(args: argparse.Namespace) -> int:
         f"refined {len(rows) - n_failed} objects in {done} images -> {out_dir / 'results.csv'} "
         f"({n_failed} objects not refined (no mask / observation failed / diverged): kept at init)"
     )
-    if broken:
-        print(f"skipped {len(broken)} broken image(s):")
-        for fid, msg in list(broken.items())[:20]:
-            print(f"  {fid}: {msg}")
     try:
         n_data = len(list_bop_frames(split))
     except (ValueError, FileNotFoundError):
         n_data = 0
-    if n_data > len(images):
-        print(f"{n_data - len(images)} image(s) of {split} have no init and were not written")
-    rate = n_obj / t_refine if t_refine > 0 else float("nan")
-    print(
-        f"speed: {rate:.1f} objects/s (observation + refinement, {iters} iterations, {ref.device}, "
-        f"{args.precision}); {done / wall:.2f} images/s including file I/O"
-    )
+    print_run_summary("image", broken, n_data - len(images), split, n_obj, t_refine, done, wall,
+                      iters, ref.device, args.precision)  # fmt: skip
     return 1 if done == 0 else 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -44,3 +45,8 @@ def load_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
         return json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{p} is not valid JSON: {exc}") from exc
+
+
+def natural_key(s: str) -> list[Any]:
+    """Sort key that orders ``scene_2`` before ``scene_10``."""
+    return [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", s)]

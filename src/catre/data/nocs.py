@@ -25,7 +25,7 @@ from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from .camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
 from .depth import load_depth, read_image
-from .io import load_pickle
+from .io import load_pickle, natural_key
 from .types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -48,11 +48,6 @@ ROTATION_ATOL = 1e-3
 
 _FRAME_FILE = re.compile(r"^(\d+)_meta\.txt$")
 _SUFFIXES = ("_color.png", "_depth.png", "_mask.png", "_coord.png", "_meta.txt", "_label.pkl")
-
-
-def _natural_key(s: str) -> list[Any]:
-    """Sort key that orders ``scene_2`` before ``scene_10``."""
-    return [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", s)]
 
 
 # ----------------------------------------------------------------------------- generic files
@@ -244,7 +239,7 @@ def list_frames(root: str | os.PathLike[str], split_file: str | os.PathLike[str]
             for f in scene.iterdir()
             if (m := _FRAME_FILE.match(f.name))
         ]
-        return sorted(ids, key=_natural_key)
+        return sorted(ids, key=natural_key)
     sf = Path(split_file)
     if not sf.is_file():
         raise FileNotFoundError(f"split file not found: {sf}")

@@ -34,8 +34,8 @@ from pycocotools import mask as mask_utils
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from ..geometry.transforms import pose_from_srt
-from .io import load_json, load_pickle
-from .nocs import ROTATION_ATOL, _natural_key
+from .io import load_json, load_pickle, natural_key
+from .nocs import ROTATION_ATOL
 from .types import ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -244,7 +244,7 @@ def read_results_dir(path: str | os.PathLike[str], report: ReadReport | None = N
     if p.is_file():
         files = [p]
     elif p.is_dir():
-        files = sorted(p.glob("results_*.pkl"), key=lambda f: _natural_key(f.name))
+        files = sorted(p.glob("results_*.pkl"), key=lambda f: natural_key(f.name))
         if not files:
             raise FileNotFoundError(f"no results_*.pkl files in {p}")
     else:

@@ -275,14 +275,14 @@ def pair_tracking_results(results: Iterable[Mapping[str, Any] | Any]) -> Trackin
         ValueError: a file names one track twice in a frame, or a track id's gt object has
         another class than the prediction (the file contradicts itself).
     """
-    from ..data.nocs import _natural_key
+    from ..data.io import natural_key
     from ..data.results import ImageResult, result_from_dict
 
     parsed = [r if isinstance(r, ImageResult) else result_from_dict(r) for r in results]
     names = [
         r.frame_id or (str(r.source) if r.source is not None else f"image {i}") for i, r in enumerate(parsed)
     ]
-    order = sorted(range(len(parsed)), key=lambda i: _natural_key(names[i]))  # stable
+    order = sorted(range(len(parsed)), key=lambda i: natural_key(names[i]))  # stable
     rows: dict[str, list[Any]] = {
         k: [] for k in ("R", "t", "s", "Rg", "tg", "sg", "cat", "hv", "f", "id", "st", "by")
     }
