@@ -212,6 +212,30 @@ def test_chunked_iterations_equal_whole_batch():
             torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)  # GEMM blocking differs
 
 
+def test_bf16_copy_keeps_fp32_weights_unrounded() -> None:
+    """Kept layers hold the original fp32 weights bit for bit, not bf16-rounded copies."""
+    from catre.model.catre import bf16_copy
+
+    torch.manual_seed(0)
+    net = build_model("catre", n_obs=64, n_prior=64).eval()
+    fast = bf16_copy(net, keep_fp32=("pcl_net.conv2",))
+    ref = dict(net.named_parameters())
+    kept = ("ts_head.", "pcl_net.conv1.", "pcl_net.conv2.", "pcl_net.stn.conv1.",
+            "pcl_net.stn.fc3.", "pcl_net.fstn.fc3.")  # fmt: skip
+    n_kept = 0
+    for name, p in fast.named_parameters():
+        if name.startswith(kept):
+            n_kept += 1
+            assert p.dtype == torch.float32, name
+            assert torch.equal(p, ref[name]), name  # would fail for a bf16 round trip
+        else:
+            assert p.dtype == torch.bfloat16, name
+    assert n_kept == 22  # 20 kept by default + conv2
+    assert net.ts_head.fc_t.weight.dtype == torch.float32  # the source is untouched
+    with pytest.raises(ValueError, match="no submodule named 'pcl_net.conv9'"):
+        bf16_copy(net, keep_fp32=("pcl_net.conv9",))
+
+
 def test_bf16_copy_keeps_transforms_in_fp32() -> None:
     """The T-Nets return I + fc3(g): in bf16 that sum is rounded to steps of 2^-8 near 1."""
     from catre.model.catre import bf16_copy

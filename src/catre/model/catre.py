@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterable
 from typing import NamedTuple
 
 import torch
@@ -177,22 +178,36 @@ class CATRE(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-def bf16_copy(net: CATRE) -> CATRE:
+def bf16_copy(net: CATRE, keep_fp32: Iterable[str] = ()) -> CATRE:
     """A copy of ``net`` for bf16 inference: bf16 weights except the first layer of each
     encoder and of the input T-Net (they see raw coordinates, which bf16 would round to ~0.4 mm),
     the last layer of each T-Net (its output is added to the identity) and the tiny TS-Head (its
-    deltas and the initial size keep fp32 resolution)."""
-    out = copy.deepcopy(net).to(torch.bfloat16)
-    for enc in (out.pcl_net, out.prior_net):
+    deltas and the initial size keep fp32 resolution).
+
+    ``keep_fp32``: names of further submodules (``"pcl_net.conv2"``) to keep in fp32. Kept
+    weights are copied from ``net`` unrounded; only the other parameters are cast.
+    """
+    out = copy.deepcopy(net)
+    keep = ["ts_head", *keep_fp32]
+    for prefix, enc in (("pcl_net", out.pcl_net), ("prior_net", out.prior_net)):
         if enc is None:
             continue
-        enc.conv1.float()
-        for tnet in (enc.stn, enc.fstn):
-            if tnet is not None:
-                tnet.fc3.float()  # the transform is I + fc3: bf16 would round it to 2^-8 steps
+        keep.append(f"{prefix}.conv1")
+        for tnet in ("stn", "fstn"):
+            if getattr(enc, tnet) is not None:
+                keep.append(f"{prefix}.{tnet}.fc3")  # the transform is I + fc3: see TNet
         if enc.stn is not None:
-            enc.stn.conv1.float()
-    out.ts_head.float()
+            keep.append(f"{prefix}.stn.conv1")
+    modules = dict(out.named_modules())
+    unknown = [k for k in keep if k not in modules]
+    if unknown:
+        raise ValueError(f"keep_fp32: no submodule named {unknown[0]!r}")
+    kept = {id(m) for k in keep for m in modules[k].modules()}
+    for m in out.modules():
+        if id(m) in kept:
+            continue
+        for param in m.parameters(recurse=False):
+            param.data = param.data.to(torch.bfloat16)
     return out
 
 
