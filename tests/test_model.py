@@ -232,7 +232,7 @@ def test_bf16_copy_keeps_fp32_weights_unrounded() -> None:
             assert p.dtype == torch.bfloat16, name
     assert n_kept == 22  # 20 kept by default + conv2
     assert net.ts_head.fc_t.weight.dtype == torch.float32  # the source is untouched
-    with pytest.raises(ValueError, match="no submodule named 'pcl_net.conv9'"):
+    with pytest.raises(ValueError, match=r"no submodule named 'pcl_net\.conv9'"):
         bf16_copy(net, keep_fp32=("pcl_net.conv9",))
 
 

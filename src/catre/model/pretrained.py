@@ -24,9 +24,10 @@ REGISTRY: dict[str, PretrainedEntry] = {
     "catre_synth_256": PretrainedEntry(
         name="catre_synth_256",
         filename="catre_synth_256.pt",
-        sha256="b5322a461898fb4ab2d32977ff9d002095d08182cf77040e86cdcba584a7c12b",
-        description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes "
-        "(configs/synth_cpu.yaml), 5176 steps of batch 16 on a 2-core CPU; fp16 storage",
+        sha256="32c9552fa82cfe74661e31c0862fcf524ddd5e45d330ff0bd91bc3fbff664a48",
+        description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes on a 2-core "
+        "CPU: 5176 steps (configs/synth_cpu.yaml), 5000 (configs/synth_cpu_rot.yaml), then 658 "
+        "with 4 iterations per sample, batch 16; fp16 storage",
     ),
 }
 DEFAULT: str | None = "catre_synth_256"
