@@ -110,3 +110,22 @@ def test_eval_bop_cli_targets(bop: tuple[Path, Path], tmp_path: Path) -> None:
     ests = [e for e in gt_estimates() if e.im_id == 1 and e.obj_id == 1][:1]
     s = _eval(bop, ests, tmp_path, "--errors", "mssd", "--targets", str(targets))
     assert s["n_gt"] == 2 and s["AR_MSSD"] == 0.5
+
+
+def test_eval_bop_symmetries_match_the_raw_models_info(tmp_path):
+    """`catre eval bop` takes the symmetries from the validated info: same transforms as the file's."""
+    from catre.cli.eval_bop import _symmetries_mm
+    from catre.data.bop import load_models_info
+    from catre.eval.bop import symmetry_transformations
+
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])
+    flip[:3, 3] = [2.0, 0.0, -3.0]  # mm
+    entry = {"diameter": 100.0, "min_x": -50.0, "min_y": -40.0, "min_z": -30.0, "size_x": 100.0,
+             "size_y": 80.0, "size_z": 60.0, "symmetries_discrete": [list(flip.ravel())],
+             "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1.0, 2.0, 0.0]}]}  # fmt: skip
+    path = tmp_path / "models_info.json"
+    path.write_text(json.dumps({"1": entry}))
+    info = load_models_info(path)[1]
+    np.testing.assert_allclose(
+        symmetry_transformations(_symmetries_mm(info)), symmetry_transformations(entry), atol=1e-9
+    )

@@ -51,13 +51,11 @@ def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[in
     import numpy as np
 
     from catre.data.bop import load_bop_mesh, load_bop_model, load_models_info
-    from catre.data.io import load_json
     from catre.eval.bop import symmetry_transformations
     from catre.eval.bop_protocol import BopObjectModel
 
     info_p = models_dir / "models_info.json"
-    infos = load_models_info(info_p)  # validates; the raw entries keep BOP's mm for the symmetries
-    raw = {int(k): v for k, v in load_json(info_p, "BOP file").items()}
+    infos = load_models_info(info_p)
     missing = sorted(obj_ids - set(infos))
     if missing:
         raise ValueError(f"{info_p}: no entry for obj_id(s) {missing}, which have ground truth")
@@ -68,11 +66,26 @@ def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[in
         out[oid] = BopObjectModel(
             oid,
             np.asarray(mesh.vertices) if mesh is not None else load_bop_model(ply, unit_scale=1.0),
-            symmetry_transformations(raw[oid]),
+            symmetry_transformations(_symmetries_mm(infos[oid])),
             infos[oid].diameter * 1000.0,
             mesh,
         )
     return out
+
+
+def _symmetries_mm(info: Any) -> dict[str, list]:
+    """A :class:`BopModelInfo`'s symmetries as a ``models_info.json`` entry again (BOP's mm)."""
+    import numpy as np
+
+    disc = np.array(info.symmetries_discrete, dtype=np.float64).reshape(-1, 4, 4)
+    disc[:, :3, 3] *= 1000.0
+    return {
+        "symmetries_discrete": [d.ravel().tolist() for d in disc],
+        "symmetries_continuous": [
+            {"axis": list(axis), "offset": list(offset * 1000.0)}
+            for axis, offset in info.symmetries_continuous
+        ],
+    }
 
 
 def _image_width(scene_dir: Path, im_id: int) -> int:
