@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass, field
 
 from catre.model.catre import CATRE
 
@@ -29,33 +30,38 @@ def load_model(args: argparse.Namespace) -> CATRE:
     return load_pretrained()
 
 
-def print_run_summary(
-    unit: str,
-    broken: dict[str, str],
-    n_without_init: int,
-    source: object,
-    n_obj: int,
-    t_refine: float,
-    done: int,
-    wall: float,
-    iters: int,
-    device: object,
-    precision: str,
-) -> None:
-    """The end-of-run lines of ``catre refine``: broken inputs, uncovered inputs, speed.
+@dataclass(frozen=True)
+class RunSummary:
+    """What one ``catre refine`` run did, for its end-of-run lines.
 
-    ``unit`` names what a row of the data is ("frame" for NOCS, "image" for BOP).
+    ``unit`` names what a row of the data is ("frame" for NOCS, "image" for BOP); ``broken``
+    maps an input's id to why it was skipped; ``t_refine`` is the time spent building
+    observations and refining (s), ``wall`` the whole run's (s).
     """
-    if broken:
-        print(f"skipped {len(broken)} broken {unit}(s):")
-        for fid, msg in list(broken.items())[:20]:
+
+    unit: str
+    source: object
+    n_obj: int
+    done: int
+    t_refine: float
+    wall: float
+    broken: dict[str, str] = field(default_factory=dict)
+    n_without_init: int = 0
+
+
+def print_run_summary(run: RunSummary, *, iters: int, device: object, precision: str) -> None:
+    """The end-of-run lines of ``catre refine``: broken inputs, uncovered inputs, speed."""
+    unit = run.unit
+    if run.broken:
+        print(f"skipped {len(run.broken)} broken {unit}(s):")
+        for fid, msg in list(run.broken.items())[:20]:
             print(f"  {fid}: {msg}")
-        if len(broken) > 20:
-            print(f"  ... and {len(broken) - 20} more")
-    if n_without_init > 0:
-        print(f"{n_without_init} {unit}(s) of {source} have no init and were not written")
-    rate = n_obj / t_refine if t_refine > 0 else float("nan")
+        if len(run.broken) > 20:
+            print(f"  ... and {len(run.broken) - 20} more")
+    if run.n_without_init > 0:
+        print(f"{run.n_without_init} {unit}(s) of {run.source} have no init and were not written")
+    rate = run.n_obj / run.t_refine if run.t_refine > 0 else float("nan")
     print(
         f"speed: {rate:.1f} objects/s (observation + refinement, {iters} iterations, {device}, "
-        f"{precision}); {done / wall:.2f} {unit}s/s including file I/O"
+        f"{precision}); {run.done / run.wall:.2f} {unit}s/s including file I/O"
     )

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_model_args, print_run_summary
+from .common import RunSummary, add_model_args, print_run_summary
 
 #: 2D IoU a prediction's box needs with a gt instance's mask box to borrow that mask.
 MIN_BOX_IOU = 0.5
@@ -349,6 +349,6 @@ def run(args: argparse.Namespace) -> int:
         f"refined {n_obj - n_failed} objects in {done} frames -> {out_dir} "
         f"({n_failed} objects not refined (observation failed / diverged): kept at init, refine_ok=False)"
     )
-    print_run_summary("frame", broken, n_data - done - len(broken), data, n_obj, t_refine, done, wall,
-                      iters, ref.device, args.precision)  # fmt: skip
+    run = RunSummary("frame", data, n_obj, done, t_refine, wall, broken, n_data - done - len(broken))
+    print_run_summary(run, iters=iters, device=ref.device, precision=args.precision)
     return 1 if done == 0 else 0

@@ -126,7 +126,7 @@ def run_bop(args: argparse.Namespace) -> int:
     from catre.data.types import ReadReport
     from catre.viz.draw import annotate
 
-    from .common import load_model, print_run_summary
+    from .common import RunSummary, load_model, print_run_summary
 
     prior = args.prior or "instance"
     if args.iters is not None and args.iters < 1:
@@ -303,6 +303,6 @@ def run_bop(args: argparse.Namespace) -> int:
         n_data = len(list_bop_frames(split))
     except (ValueError, FileNotFoundError):
         n_data = 0
-    print_run_summary("image", broken, n_data - len(images), split, n_obj, t_refine, done, wall,
-                      iters, ref.device, args.precision)  # fmt: skip
+    run = RunSummary("image", split, n_obj, done, t_refine, wall, broken, n_data - len(images))
+    print_run_summary(run, iters=iters, device=ref.device, precision=args.precision)
     return 1 if done == 0 else 0

@@ -59,10 +59,6 @@ _MM = 1e-3
 _INFO_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
 
 
-def _load_json(path: Path) -> Any:
-    return load_json(path, "BOP file")
-
-
 def _int_keys(d: Any, path: Path) -> dict[int, Any]:
     if not isinstance(d, Mapping):
         raise ValueError(f"{path}: expected a JSON object keyed by ids, got {type(d).__name__}")
@@ -70,6 +66,11 @@ def _int_keys(d: Any, path: Path) -> dict[int, Any]:
         return {int(k): v for k, v in d.items()}
     except ValueError:
         raise ValueError(f"{path}: keys must be integer ids, got {sorted(d)[:5]}") from None
+
+
+def _load_id_json(path: Path) -> dict[int, Any]:
+    """A BOP JSON file keyed by integer ids (scene_camera, scene_gt, models_info, ...)."""
+    return _int_keys(load_json(path, "BOP file"), path)
 
 
 def _floats(v: Any, n: int, where: str) -> np.ndarray:
@@ -119,7 +120,7 @@ class BopModelInfo:
 def load_models_info(path: str | os.PathLike[str]) -> dict[int, BopModelInfo]:
     """Read ``models_info.json`` -> ``{obj_id: BopModelInfo}`` with all lengths in metres."""
     p = Path(path)
-    raw = _int_keys(_load_json(p), p)
+    raw = _load_id_json(p)
     out: dict[int, BopModelInfo] = {}
     for oid, d in raw.items():
         where = f"{p}: object {oid}"
@@ -289,16 +290,16 @@ def read_bop_scene(scene_dir: str | os.PathLike[str]) -> BopScene:
     if not d.is_dir():
         raise FileNotFoundError(f"BOP scene directory not found: {d}")
     cam_p = d / "scene_camera.json"
-    camera = _int_keys(_load_json(cam_p), cam_p)
+    camera = _load_id_json(cam_p)
     gt: dict[int, list[dict[str, Any]]] = {}
     gt_p = d / "scene_gt.json"
     if gt_p.is_file():
-        gt = _int_keys(_load_json(gt_p), gt_p)
+        gt = _load_id_json(gt_p)
         extra_ids = sorted(set(gt) - set(camera))
         if extra_ids:
             raise ValueError(f"{gt_p}: images {extra_ids[:5]} have no entry in {cam_p}")
     info_p = d / "scene_gt_info.json"
-    gt_info = _int_keys(_load_json(info_p), info_p) if info_p.is_file() else None
+    gt_info = _load_id_json(info_p) if info_p.is_file() else None
     if gt_info is not None:
         for im, lst in gt.items():
             n_info = len(gt_info.get(im, []))
@@ -315,7 +316,7 @@ def list_bop_frames(split_dir: str | os.PathLike[str]) -> list[tuple[Path, int]]
     out: list[tuple[Path, int]] = []
     for sd in sorted(p for p in root.iterdir() if (p / "scene_camera.json").is_file()):
         cam_p = sd / "scene_camera.json"
-        out.extend((sd, im) for im in sorted(_int_keys(_load_json(cam_p), cam_p)))
+        out.extend((sd, im) for im in sorted(_load_id_json(cam_p)))
     return out
 
 
