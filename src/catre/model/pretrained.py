@@ -24,10 +24,10 @@ REGISTRY: dict[str, PretrainedEntry] = {
     "catre_synth_256": PretrainedEntry(
         name="catre_synth_256",
         filename="catre_synth_256.pt",
-        sha256="32c9552fa82cfe74661e31c0862fcf524ddd5e45d330ff0bd91bc3fbff664a48",
+        sha256="baced7709f5b7adede0db0d32cf49f1b8c5cfd154e70f5fb020e25cc84ede48f",
         description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes on a 2-core "
         "CPU: 5176 steps (configs/synth_cpu.yaml), 5000 (configs/synth_cpu_rot.yaml), then 658 "
-        "with 4 iterations per sample, batch 16; fp16 storage",
+        "and 2700 with 4 iterations per sample, batch 16; fp16 storage",
     ),
 }
 DEFAULT: str | None = "catre_synth_256"
