@@ -149,3 +149,17 @@ def test_refine_cli_json_init(dataset: tuple[Path, Path, Path], tmp_path: Path) 
     for r in got:
         assert len(r.gt) == len(r.pred) > 0  # gt from the frame's label
         assert set(r.extra["refine_mask_source"]) == {"segmentation"}
+
+
+def test_run_summary_lists_20_broken_inputs_and_counts_the_rest(capsys) -> None:
+    from catre.cli.common import RunSummary, print_run_summary
+
+    broken = {f"scene_1/{i:04d}": "zero depth" for i in range(25)}
+    run = RunSummary("frame", "data/test", n_obj=30, done=10, t_refine=2.0, wall=4.0, broken=broken,
+                     n_without_init=3)  # fmt: skip
+    print_run_summary(run, iters=4, device="cpu", precision="fp32")
+    out = capsys.readouterr().out
+    assert "skipped 25 broken frame(s):" in out
+    assert out.count(": zero depth") == 20 and "... and 5 more" in out
+    assert "3 frame(s) of data/test have no init and were not written" in out
+    assert "15.0 objects/s" in out and "2.50 frames/s" in out
