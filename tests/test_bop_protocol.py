@@ -126,6 +126,4 @@ def test_eval_bop_symmetries_match_the_raw_models_info(tmp_path):
     path = tmp_path / "models_info.json"
     path.write_text(json.dumps({"1": entry}))
     info = load_models_info(path)[1]
-    np.testing.assert_allclose(
-        symmetry_transformations(_symmetries_mm(info)), symmetry_transformations(entry), atol=1e-9
-    )
+    np.testing.assert_allclose(_symmetries_mm(info), symmetry_transformations(entry), atol=1e-9)

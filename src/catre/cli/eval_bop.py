@@ -51,7 +51,6 @@ def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[in
     import numpy as np
 
     from catre.data.bop import load_bop_mesh, load_bop_model, load_models_info
-    from catre.eval.bop import symmetry_transformations
     from catre.eval.bop_protocol import BopObjectModel
 
     info_p = models_dir / "models_info.json"
@@ -66,26 +65,21 @@ def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[in
         out[oid] = BopObjectModel(
             oid,
             np.asarray(mesh.vertices) if mesh is not None else load_bop_model(ply, unit_scale=1.0),
-            symmetry_transformations(_symmetries_mm(infos[oid])),
+            _symmetries_mm(infos[oid]),
             infos[oid].diameter * 1000.0,
             mesh,
         )
     return out
 
 
-def _symmetries_mm(info: Any) -> dict[str, list]:
-    """A :class:`BopModelInfo`'s symmetries as a ``models_info.json`` entry again (BOP's mm)."""
-    import numpy as np
+def _symmetries_mm(info: Any) -> Any:
+    """A :class:`BopModelInfo`'s symmetry transforms ``(K, 4, 4)`` with BOP's mm translations."""
+    from catre.eval.bop import symmetry_transforms
 
-    disc = np.array(info.symmetries_discrete, dtype=np.float64).reshape(-1, 4, 4)
-    disc[:, :3, 3] *= 1000.0
-    return {
-        "symmetries_discrete": [d.ravel().tolist() for d in disc],
-        "symmetries_continuous": [
-            {"axis": list(axis), "offset": list(offset * 1000.0)}
-            for axis, offset in info.symmetries_continuous
-        ],
-    }
+    # t = offset - R @ offset is linear in the offset: scaling the results equals scaling the inputs
+    syms = symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous)
+    syms[:, :3, 3] *= 1000.0
+    return syms
 
 
 def _image_width(scene_dir: Path, im_id: int) -> int:

@@ -59,18 +59,15 @@ _MM = 1e-3
 _INFO_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
 
 
-def _int_keys(d: Any, path: Path) -> dict[int, Any]:
+def _load_id_json(path: Path) -> dict[int, Any]:
+    """A BOP JSON file keyed by integer ids (scene_camera, scene_gt, models_info, ...)."""
+    d = load_json(path, "BOP file")
     if not isinstance(d, Mapping):
         raise ValueError(f"{path}: expected a JSON object keyed by ids, got {type(d).__name__}")
     try:
         return {int(k): v for k, v in d.items()}
     except ValueError:
         raise ValueError(f"{path}: keys must be integer ids, got {sorted(d)[:5]}") from None
-
-
-def _load_id_json(path: Path) -> dict[int, Any]:
-    """A BOP JSON file keyed by integer ids (scene_camera, scene_gt, models_info, ...)."""
-    return _int_keys(load_json(path, "BOP file"), path)
 
 
 def _floats(v: Any, n: int, where: str) -> np.ndarray:

@@ -16,6 +16,7 @@ from .bop import (
     mspd,
     mssd,
     symmetry_transformations,
+    symmetry_transforms,
     vsd,
 )
 from .nocs import (
@@ -86,6 +87,7 @@ __all__ = [
     "rt_errors",
     "summaries_table",
     "symmetry_transformations",
+    "symmetry_transforms",
     "tracking_table",
     "translation_error_cm",
     "voc_ap",

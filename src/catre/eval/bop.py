@@ -52,6 +52,7 @@ __all__ = [
     "mssd",
     "render_depth",
     "symmetry_transformations",
+    "symmetry_transforms",
     "vsd",
 ]
 
@@ -69,26 +70,39 @@ def symmetry_transformations(model_info: Mapping[str, Any], max_sym_disc_step: f
     """Symmetry transformations of one ``models_info.json`` entry -> ``(K, 4, 4)``, identity first.
 
     ``model_info``: ``diameter`` and optional ``symmetries_discrete`` (list of 16 numbers, row-major
-    4x4) and ``symmetries_continuous`` (list of ``{"axis": [3], "offset": [3]}``). Each discrete
-    symmetry (and the identity) is composed with each discretised continuous one.
+    4x4) and ``symmetries_continuous`` (list of ``{"axis": [3], "offset": [3]}``).
     """
-    disc = [np.eye(4)]
+    disc = []
     for k, sym in enumerate(model_info.get("symmetries_discrete") or []):
         m = np.asarray(sym, dtype=np.float64)
         if m.size != 16:
             raise ValueError(f"symmetries_discrete[{k}] must have 16 numbers, got {m.size}")
         disc.append(m.reshape(4, 4))
     cont = []
-    if model_info.get("symmetries_continuous"):
+    for k, sym in enumerate(model_info.get("symmetries_continuous") or []):
+        try:
+            cont.append((np.asarray(sym["axis"], np.float64), np.asarray(sym["offset"], np.float64)))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"symmetries_continuous[{k}] needs 'axis' and 'offset': {exc}") from exc
+    return symmetry_transforms(np.reshape(disc, (-1, 4, 4)), cont, max_sym_disc_step)
+
+
+def symmetry_transforms(
+    discrete: np.ndarray, continuous: Sequence[tuple[np.ndarray, np.ndarray]], max_sym_disc_step: float = 0.01
+) -> np.ndarray:
+    """Symmetry transformations from parsed symmetries -> ``(K, 4, 4)``, identity first.
+
+    ``discrete: (D, 4, 4)``; ``continuous``: ``(axis (3,), offset (3,))`` pairs, the offset in the
+    unit of the discrete translations. Each discrete symmetry (and the identity) is composed with
+    each continuous one, discretised in steps of at most ``max_sym_disc_step`` rad.
+    """
+    disc = [np.eye(4), *np.asarray(discrete, dtype=np.float64).reshape(-1, 4, 4)]
+    cont = []
+    if len(continuous):
         if not max_sym_disc_step > 0:
             raise ValueError(f"max_sym_disc_step must be positive, got {max_sym_disc_step}")
         n = int(np.ceil(np.pi / max_sym_disc_step))
-        for k, sym in enumerate(model_info["symmetries_continuous"]):
-            try:
-                axis = np.asarray(sym["axis"], dtype=np.float64)
-                offset = np.asarray(sym["offset"], dtype=np.float64)
-            except (KeyError, TypeError) as exc:
-                raise ValueError(f"symmetries_continuous[{k}] needs 'axis' and 'offset': {exc}") from exc
+        for axis, offset in continuous:
             R = axis_angle_to_matrix(axis, 2.0 * np.pi * np.arange(n) / n)  # (n, 3, 3)
             t = offset - R @ offset  # rotation about the axis through ``offset``
             cont.extend(compose_rt(R[i], t[i]) for i in range(n))
