@@ -79,4 +79,5 @@ def test_gradients_flow_to_the_estimate_only():
         rot6d_to_matrix(d6), t_est, s, R, t + 0.01, s, prior, torch.tensor([True, False, True])
     )
     total_loss(terms).backward()
-    assert d6.grad is not None and torch.isfinite(d6.grad).all() and t_est.grad is not None
+    for g in (d6.grad, t_est.grad):
+        assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0

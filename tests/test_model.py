@@ -153,7 +153,7 @@ def test_iterations_chain_and_detach():
     # without detaching, gradients do flow through the chain
     chained = model.iterate(obs, prior, pose, iters=2, detach=False)
     (g,) = torch.autograd.grad(chained[1].t.sum(), chained[0].t)
-    assert g is not None
+    assert torch.isfinite(g).all() and g.abs().sum() > 0  # (autograd.grad raises if unconnected)
 
 
 @pytest.mark.parametrize("name", sorted(MODEL_CONFIGS))

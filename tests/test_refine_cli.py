@@ -2,21 +2,33 @@
 
 from __future__ import annotations
 
+import dataclasses
+import pickle
+import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 import catre
 from _refine_helpers import identity_model
 from catre.cli.main import main
-from catre.data.nocs import list_frames, read_frame
-from catre.data.results import ImageResult, read_results_dir, write_init_json, write_results_pkl
+from catre.data.nocs import list_frames, load_pickle, read_frame
+from catre.data.results import (
+    ImageResult,
+    read_init_json,
+    read_results_dir,
+    result_from_dict,
+    write_init_json,
+    write_results_pkl,
+)
 from catre.data.synth import SynthConfig, generate_dataset
 from catre.data.types import ObjectAnnotation
 from catre.eval.nocs import evaluate_nocs
 from catre.geometry.rotations import perturb_rotation
+from catre.geometry.symmetry import CATEGORIES
 from catre.model.checkpoint import save_checkpoint
 
 SMALL = ["--random-weights", "--config", "catre_256", "--no-progress"]
@@ -82,33 +94,164 @@ def test_refine_frame_batches_and_reports_failures(dataset: tuple[Path, Path, Pa
     np.testing.assert_array_equal(out2.ok, out.ok)
 
 
+GT_KEYS = ("gt_class_ids", "gt_RTs", "gt_scales", "gt_handle_visibility", "gt_bboxes")
+COPIED_PRED_KEYS = ("pred_class_ids", "pred_scores", "pred_bboxes", "pred_inst_ids", "image_path")
+
+
+def _raw(directory: Path) -> dict[str, dict]:
+    """``{file name: raw results dict}`` of a results directory."""
+    return {p.name: load_pickle(p) for p in sorted(directory.glob("results_*.pkl"))}
+
+
+def _summary_counts(text: str) -> tuple[int, int]:
+    """(objects refined, frames) of ``catre refine``'s ``refined N objects in F frames`` line."""
+    m = re.search(r"refined (\d+) objects in (\d+) frames", text)
+    assert m, text
+    return int(m[1]), int(m[2])
+
+
+def _check_copied(got: dict, src: dict) -> None:
+    """The gt arrays and the non-pose pred arrays are the source's, bit for bit (and dtype)."""
+    for k in (*GT_KEYS, *COPIED_PRED_KEYS):
+        assert k in got, k
+        if isinstance(src[k], np.ndarray):
+            assert got[k].dtype == src[k].dtype, k
+            np.testing.assert_array_equal(got[k], src[k], err_msg=k)
+        else:
+            assert got[k] == src[k], k
+
+
+def _check_refined_layout(d: dict, src: dict, iters: int) -> None:
+    """``pred_RTs_iter[0]`` is the init, ``[-1]`` the written pose; refine_ok False keeps the init."""
+    n = len(src["pred_class_ids"])
+    RTs, scales, ok = d["pred_RTs_iter"], d["pred_scales_iter"], d["refine_ok"]
+    assert RTs.shape == (iters + 1, n, 4, 4) and scales.shape == (iters + 1, n, 3)
+    assert ok.shape == (n,) and ok.dtype == bool
+    np.testing.assert_array_equal(RTs[0], src["pred_RTs"])
+    np.testing.assert_array_equal(scales[0], src["pred_scales"])
+    np.testing.assert_array_equal(RTs[-1], d["pred_RTs"])
+    np.testing.assert_array_equal(scales[-1], d["pred_scales"])
+    assert np.isfinite(d["pred_RTs"]).all() and (d["pred_scales"] > 0).all()
+    assert len(d["refine_errors"]) == len(d["refine_mask_source"]) == n
+    for i in range(n):
+        if ok[i]:
+            assert d["refine_errors"][i] == ""
+        else:  # not refined: the init, exactly, at every iteration, and the reason
+            assert d["refine_errors"][i]
+            for k in range(iters + 1):
+                np.testing.assert_array_equal(RTs[k, i], src["pred_RTs"][i])
+                np.testing.assert_array_equal(scales[k, i], src["pred_scales"][i])
+            np.testing.assert_array_equal(d["pred_RTs"][i], src["pred_RTs"][i])
+            np.testing.assert_array_equal(d["pred_scales"][i], src["pred_scales"][i])
+
+
 def test_refine_cli_results(dataset: tuple[Path, Path, Path], tmp_path: Path, capsys) -> None:
     data, init_dir, _ = dataset
     out = tmp_path / "out"
     assert main(["refine", "--data", str(data), "--init", str(init_dir), "--out", str(out), *SMALL]) == 0
     text = capsys.readouterr().out
     assert "objects/s" in text
-    src = {r.frame_id: r for r in read_results_dir(init_dir)}
-    got = read_results_dir(out)
-    assert sorted(p.name for p in out.glob("results_*.pkl")) == sorted(p.name for p in init_dir.glob("*.pkl"))
-    for r in got:
-        s = src[r.frame_id]
-        for a, b in zip(r.gt, s.gt, strict=True):  # gt copied bit for bit
-            np.testing.assert_array_equal(a.extra["RT"], b.extra["RT"])
-        n = len(r.pred)
-        assert r.extra["pred_RTs_iter"].shape == (5, n, 4, 4)
-        assert r.extra["pred_scales_iter"].shape == (5, n, 3)
-        assert r.extra["refine_ok"].shape == (n,)
-        assert [p.score for p in r.pred] == [p.score for p in s.pred]
-        # iteration 0 is the init, exactly
-        np.testing.assert_array_equal(r.extra["pred_RTs_iter"][0], [p.extra["RT"] for p in s.pred])
-    assert evaluate_nocs([_dict(p) for p in sorted(out.glob("*.pkl"))]) is not None
+    src, got = _raw(init_dir), _raw(out)
+    # one file per frame, under the init's names
+    assert sorted(got) == sorted(src) and len(got) == len(list_frames(data))
+    n_ok = 0
+    for name, d in got.items():
+        _check_copied(d, src[name])
+        _check_refined_layout(d, src[name], iters=4)
+        # random weights may diverge (refine_ok False, init kept: checked above); every object has
+        # its gt instance's mask
+        assert set(d["refine_mask_source"]) == {"pred_inst_ids"}
+        assert d["refine_info"]["iters"] == 4 and d["refine_info"]["n_obs"] == 256
+        n_ok += int(d["refine_ok"].sum())
+    assert _summary_counts(text) == (n_ok, len(list_frames(data)))
+    # the written files evaluate: every gt and prediction is counted, the APs are fractions
+    rep = evaluate_nocs(list(got.values()))
+    ref = evaluate_nocs(list(src.values()))
+    assert rep.n_images == len(list_frames(data))
+    np.testing.assert_array_equal(rep.n_gt, ref.n_gt)
+    np.testing.assert_array_equal(rep.n_pred, ref.n_pred)
+    assert rep.n_gt.sum() == sum(len(d["gt_class_ids"]) for d in src.values())
+    present = rep.n_gt > 0
+    assert ((rep.iou_aps[:6][present] >= 0) & (rep.iou_aps[:6][present] <= 1)).all()
+    assert (rep.iou_aps[:6][~present] == 0).all()  # no gt and no prediction: AP 0
 
 
-def _dict(path: Path) -> dict:
-    from catre.data.nocs import load_pickle
+def test_refine_cli_failed_object_keeps_init(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    """An init 10 m off its object has no depth point in its ball: not refined, init kept exactly.
 
-    return load_pickle(path)
+    The identity network refines the others to their init up to a float32 round trip, so only the
+    failed object is bit-exact by construction of the output (checked by _check_refined_layout)."""
+    data, init_dir, _ = dataset
+    ckpt = save_checkpoint(tmp_path / "identity.pt", identity_model())
+    init = tmp_path / "init"
+    shutil.copytree(init_dir, init)
+    first = sorted(init.glob("results_*.pkl"))[0]
+    d = load_pickle(first)
+    d["pred_RTs"] = d["pred_RTs"].copy()
+    d["pred_RTs"][0, 2, 3] += 10.0
+    first.write_bytes(pickle.dumps(d))
+    out = tmp_path / "out"
+    assert main(["refine", "--data", str(data), "--init", str(init), "--out", str(out), "--ckpt", str(ckpt),
+                 "--iters", "2", "--no-progress"]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    src, got = _raw(init), _raw(out)
+    assert sorted(got) == sorted(src)
+    for name, g in got.items():
+        _check_copied(g, src[name])
+        _check_refined_layout(g, src[name], iters=2)
+    bad = got[first.name]
+    n = len(bad["refine_ok"])
+    assert bad["refine_ok"].tolist() == [False] + [True] * (n - 1)
+    assert "ball" in bad["refine_errors"][0]
+    # the refined ones moved by no more than float32 rounding (identity network)
+    np.testing.assert_allclose(bad["pred_RTs"][1:], src[first.name]["pred_RTs"][1:], atol=1e-5)
+    n_obj = sum(len(g["refine_ok"]) for g in got.values())
+    assert _summary_counts(text) == (n_obj - 1, len(got))
+    assert "1 objects not refined" in text
+
+
+@pytest.fixture(scope="module")
+def gt_init(dataset: tuple[Path, Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results init directory whose predictions are the ground truth itself."""
+    data, _, _ = dataset
+    init = tmp_path_factory.mktemp("gt_init")
+    for fid in list_frames(data):
+        frame = read_frame(data, fid)
+        preds = [dataclasses.replace(o, score=1.0 - 0.01 * i, extra={}) for i, o in enumerate(frame.objects)]
+        res = ImageResult(gt=list(frame.objects), pred=preds, image_path=f"data/real/test/{fid}")
+        ids = np.array([o.inst_id for o in frame.objects], np.int32)
+        write_results_pkl(init / f"results_test_{fid.replace('/', '_')}.pkl", res, {"pred_inst_ids": ids})
+    return init
+
+
+def test_refine_cli_gt_init_identity_model_scores_100(
+    dataset: tuple[Path, Path, Path], gt_init: Path, tmp_path: Path
+) -> None:
+    """Predictions equal to the gt, refined by a network that changes nothing: 100 on every metric."""
+    data, _, _ = dataset
+    ckpt = save_checkpoint(tmp_path / "identity.pt", identity_model())
+    out = tmp_path / "out"
+    assert main(["refine", "--data", str(data), "--init", str(gt_init), "--out", str(out), "--ckpt",
+                 str(ckpt), "--iters", "2", "--no-progress"]) == 0  # fmt: skip
+    src, got = _raw(gt_init), _raw(out)
+    assert sorted(got) == sorted(src) and len(got) == len(list_frames(data))
+    for name, d in got.items():
+        _check_copied(d, src[name])
+        _check_refined_layout(d, src[name], iters=2)
+        assert d["refine_ok"].all()
+    rep, ref = evaluate_nocs(list(got.values())), evaluate_nocs(list(src.values()))
+    present = [c for c, n in zip(CATEGORIES, rep.n_gt, strict=True) if n > 0]
+    assert present
+    for c in CATEGORIES:
+        s = rep.summary()["per_class"][c]
+        want = 100.0 if c in present else 0.0  # a class without gt and predictions: AP 0
+        for k in ("iou_25", "iou_50", "iou_75", "5deg_2cm", "5deg_5cm", "10deg_5cm"):
+            assert s[k] == pytest.approx(want), (c, k, s[k])
+    # the same report as the gt init itself (every threshold decision the same)
+    np.testing.assert_array_equal(rep.iou_aps, ref.iou_aps)
+    np.testing.assert_array_equal(rep.pose_aps, ref.pose_aps)
 
 
 def test_refine_cli_identity_model_keeps_poses(dataset: tuple[Path, Path, Path], tmp_path: Path) -> None:
@@ -118,37 +261,79 @@ def test_refine_cli_identity_model_keeps_poses(dataset: tuple[Path, Path, Path],
     assert main(["refine", "--data", str(data), "--init", str(init_dir), "--out", str(out), "--ckpt",
                  str(ckpt), "--iters", "2", "--no-progress", "--vis", "1"]) == 0  # fmt: skip
     src = {r.frame_id: r for r in read_results_dir(init_dir)}
-    for r in read_results_dir(out):
+    got = read_results_dir(out)
+    assert sorted(r.frame_id for r in got) == list_frames(data)
+    for r in got:
         assert r.extra["refine_ok"].all()
         assert r.extra["pred_RTs_iter"].shape[0] == 3
         for a, b in zip(r.pred, src[r.frame_id].pred, strict=True):
+            assert (a.class_id, a.score, a.bbox) == (b.class_id, b.score, b.bbox)
+            np.testing.assert_allclose(a.R, b.R, atol=1e-5)
             np.testing.assert_allclose(a.t, b.t, atol=1e-6)
             np.testing.assert_allclose(a.size, b.size, rtol=1e-5)
-    assert len(list((out / "vis").glob("*.png"))) == 1
+    # unchanged poses, unchanged IoU APs (no IoU lies within float32 rounding of a threshold here)
+    rep = evaluate_nocs(list(_raw(out).values()))
+    ref = evaluate_nocs(list(_raw(init_dir).values()))
+    np.testing.assert_array_equal(rep.iou_aps, ref.iou_aps)
+    # --vis 1: the first frame, annotated at the frame's size
+    first = list_frames(data)[0]
+    vis = sorted((out / "vis").glob("*.png"))
+    assert [p.name for p in vis] == [first.replace("/", "_") + ".png"]
+    with Image.open(vis[0]) as im:
+        assert im.format == "PNG"
+        assert im.size[::-1] == read_frame(data, first).depth.shape
 
 
 def test_refine_cli_skips_broken_frame(dataset: tuple[Path, Path, Path], tmp_path: Path, capsys) -> None:
     data, init_dir, _ = dataset
     broken = tmp_path / "data"
     shutil.copytree(data, broken)
-    bad = list_frames(broken)[0]
+    bad, *good = list_frames(broken)
     (broken / f"{bad}_depth.png").write_bytes(b"not a png")
     out = tmp_path / "out"
     assert main(["refine", "--data", str(broken), "--init", str(init_dir), "--out", str(out), *SMALL]) == 0
     text = capsys.readouterr().out
     assert "skipped 1 broken frame" in text and bad in text
+    # exactly the broken frame is missing; the others are written
+    assert sorted(r.frame_id for r in read_results_dir(out)) == good
     assert len(list(out.glob("results_*.pkl"))) == len(list_frames(data)) - 1
+    assert _summary_counts(text)[1] == len(good)
+    # all frames broken: nothing done, exit status 1
+    for fid in good:
+        (broken / f"{fid}_depth.png").write_bytes(b"not a png")
+    assert main(["refine", "--data", str(broken), "--init", str(init_dir), "--out", str(tmp_path / "o2"),
+                 *SMALL]) == 1  # fmt: skip
+    assert f"skipped {len(list_frames(data))} broken frame" in capsys.readouterr().out
 
 
 def test_refine_cli_json_init(dataset: tuple[Path, Path, Path], tmp_path: Path) -> None:
     data, _, js = dataset
     out = tmp_path / "out"
     assert main(["refine", "--data", str(data), "--init", str(js), "--out", str(out), *SMALL]) == 0
+    inits = read_init_json(js)
     got = read_results_dir(out)
-    assert sorted(r.frame_id for r in got) == list_frames(data)
+    assert sorted(r.frame_id for r in got) == list_frames(data) == sorted(inits)
     for r in got:
-        assert len(r.gt) == len(r.pred) > 0  # gt from the frame's label
+        frame = read_frame(data, r.frame_id)
+        # gt from the frame's label
+        assert len(r.gt) == len(frame.objects) == len(r.pred) > 0
+        for g, o in zip(r.gt, frame.objects, strict=True):
+            assert g.class_id == o.class_id and g.handle_visible == o.handle_visible
+            np.testing.assert_allclose(g.R, o.R, atol=1e-6)
+            np.testing.assert_allclose(g.t, o.t, atol=1e-6)
+            np.testing.assert_allclose(g.size, o.size, rtol=1e-6)
         assert set(r.extra["refine_mask_source"]) == {"segmentation"}
+        # iteration 0 is the JSON's init pose; the JSON's score and class are kept
+        d = _raw(out)[r.source.name]
+        init0 = result_from_dict(
+            {**d, "pred_RTs": d["pred_RTs_iter"][0], "pred_scales": d["pred_scales_iter"][0]}
+        )
+        for p, q, j in zip(init0.pred, r.pred, inits[r.frame_id], strict=True):
+            assert p.class_id == q.class_id == j.class_id
+            assert q.score == pytest.approx(j.score) and j.score == pytest.approx(0.9)
+            np.testing.assert_allclose(p.R, j.R, atol=1e-6)
+            np.testing.assert_allclose(p.t, j.t, atol=1e-6)
+            np.testing.assert_allclose(p.size, j.size, rtol=1e-6)
 
 
 def test_run_summary_lists_20_broken_inputs_and_counts_the_rest(capsys) -> None:
