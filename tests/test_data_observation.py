@@ -11,6 +11,8 @@ from PIL import Image
 from catre.data.camera import CAMERA25, REAL275, Intrinsics
 from catre.data.depth import backproject, backproject_pixels, load_depth
 from catre.data.observation import (
+    FailReason,
+    ObservationError,
     ball_filter,
     ball_mask,
     observe_frame,
@@ -312,6 +314,7 @@ def test_observe_frame_reports_failures_per_object():
     assert res.errors[0] is None
     assert "depth is zero" in res.errors[1]
     assert "mask has no pixels" in res.errors[2]
+    assert res.reasons == [None, FailReason.NO_DEPTH, FailReason.EMPTY_MASK]
     np.testing.assert_array_equal(res.n_valid, [400, 0, 0])
     assert not res.points[1:].any()
     with pytest.raises(ValueError, match=r"object 1: .*object 2: "):
@@ -322,6 +325,24 @@ def test_observe_frame_reports_failures_per_object():
     np.testing.assert_array_equal(res.points, res2.points)
     single = observe_object(depth, SMALL.K, label == 1, t, s, n_points=128, rng=3)
     np.testing.assert_array_equal(res.points[0], single.points)
+
+
+def test_failure_reasons_are_typed():
+    depth, label, t, s = _scene()
+    far = t + np.array([0, 0, 50.0])
+    with pytest.raises(ObservationError) as info:
+        observe_object(depth, SMALL.K, label == 1, far, s)
+    assert info.value.reason is FailReason.NO_POINT_NEAR_INIT and "no point within" in str(info.value)
+    # a bad init of one object fails that object only, typed, the message naming the argument
+    ts = np.stack([t, far, np.full(3, np.nan)])
+    res = observe_frame(depth, SMALL.K, label, ts, np.stack([s, s, s]), n_points=64, instance_ids=[1, 1, 1])
+    assert res.reasons == [None, FailReason.NO_POINT_NEAR_INIT, FailReason.BAD_INIT]
+    assert "t_init contains NaN" in res.errors[2]
+    assert FailReason.DIVERGED == "diverged" and str(FailReason.NO_MASK) == "no_mask"
+    import pickle
+
+    back = pickle.loads(pickle.dumps(info.value))
+    assert back.reason is FailReason.NO_POINT_NEAR_INIT and str(back) == str(info.value)
 
 
 def test_observe_frame_frame_level_errors_raise():

@@ -12,7 +12,14 @@ from PIL import Image
 from pycocotools import mask as mask_utils
 from scipy.spatial.transform import Rotation
 
-from catre.data.bop import load_bop_model, load_models_info, read_bop_frame, read_bop_scene
+from catre.data.bop import (
+    load_bop_mesh,
+    load_bop_model,
+    load_bop_prior_source,
+    load_models_info,
+    read_bop_frame,
+    read_bop_scene,
+)
 from catre.data.camera import CAMERA25, REAL275, Intrinsics
 from catre.data.depth import backproject
 from catre.data.nocs import default_intrinsics, list_frames, read_annotations, read_frame, read_mask
@@ -293,7 +300,7 @@ def test_bad_rotation_and_shape_mismatch(tmp_path: Path) -> None:
     rots = np.array([o["R"] for o in objs], np.float32)
     rots[0] *= 1.1
     make_nocs_frame(root, objects=objs, label_overrides={"rotations": rots})
-    with pytest.raises(ValueError, match=r"label\.pkl \(instance 1\): rotation is not orthonormal"):
+    with pytest.raises(ValueError, match=r"label\.pkl \(instance 1\): rotation is not a rotation matrix"):
         read_frame(root, "scene_1/0000")
     make_nocs_frame(root, label_overrides={"scales": np.array([0.1, 0.2, 0.3], np.float32)})
     with pytest.raises(ValueError, match=r"label\.pkl: arrays do not agree"):
@@ -574,6 +581,25 @@ def make_bop(tmp_path: Path) -> tuple[Path, Path, dict]:
     Image.fromarray(m).save(sd / "mask_visib" / "000000_000000.png")
     Image.fromarray(np.zeros_like(m)).save(sd / "mask_visib" / "000000_000001.png")  # fully occluded
     return sd, models, {"R": R, "t_mm": t_mm}
+
+
+def test_bop_prior_source_mesh_or_points(tmp_path: Path) -> None:
+    import trimesh
+
+    _, models, _ = make_bop(tmp_path)
+    mesh = load_bop_prior_source(models / "obj_000001.ply")
+    assert isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) == 12
+    np.testing.assert_allclose(mesh.extents, [0.04, 0.06, 0.02], atol=1e-9)
+    pts = np.random.default_rng(0).uniform(-10, 10, (30, 3))
+    trimesh.PointCloud(pts).export(models / "obj_000002.ply")  # a PLY without faces
+    v = load_bop_prior_source(models / "obj_000002.ply")
+    assert isinstance(v, np.ndarray) and v.shape == (30, 3)
+    np.testing.assert_allclose(np.sort(v, axis=0), np.sort(pts, axis=0) * 1e-3, atol=1e-7)
+    np.testing.assert_allclose(load_bop_model(models / "obj_000002.ply"), v)
+    with pytest.raises(ValueError, match="no triangles"):
+        load_bop_mesh(models / "obj_000002.ply")
+    with pytest.raises(FileNotFoundError):
+        load_bop_prior_source(models / "obj_000003.ply")
 
 
 def test_bop_scene_in_metres(tmp_path: Path) -> None:

@@ -11,6 +11,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from .checks import as_finite_array as _to_numpy
+from .checks import check_pose as _check_pose
 from .data.camera import Intrinsics
 from .data.observation import observe_frame, sample_points
 from .data.priors import resolve_prior
@@ -23,8 +25,6 @@ ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]
 
 #: Fewer observed points than this carry no usable shape evidence.
 MIN_POINTS = 8
-#: Tolerance on ``R R^T = I`` for initial rotations.
-ROTATION_ATOL = 1e-3
 
 
 @dataclass
@@ -81,46 +81,6 @@ class FrameRefineResult:
     def n_failed(self) -> int:
         """Objects that were not refined."""
         return int((~self.ok).sum())
-
-
-def _to_numpy(x: Any, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}: {exc}") from exc
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return a
-
-
-def _check_pose(R: Any, t: Any, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    R, t, s = _to_numpy(R, "R"), _to_numpy(t, "t"), _to_numpy(s, "s")
-    single = R.ndim == 2
-    if single:
-        R, t, s = R[None], t[None] if t.ndim == 1 else t, s[None] if s.ndim == 1 else s
-    if R.ndim != 3 or R.shape[1:] != (3, 3):
-        raise ValueError(f"R must have shape (3, 3) or (B, 3, 3), got {R.shape}")
-    B = len(R)
-    if B == 0:
-        raise ValueError("R is an empty batch")
-    if t.shape != (B, 3):
-        raise ValueError(f"t must have shape {(3,) if single else (B, 3)} to match R, got {t.shape}")
-    if s.shape != (B, 3):
-        raise ValueError(f"s must have shape {(3,) if single else (B, 3)} to match R, got {s.shape}")
-    err = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-    bad = np.flatnonzero((err > ROTATION_ATOL) | (np.linalg.det(R) <= 0))
-    if len(bad):
-        raise ValueError(
-            f"R is not a rotation matrix (orthonormal, det +1) for batch item(s) {bad[:10].tolist()}"
-        )
-    bad = np.flatnonzero((s <= 0).any(axis=1))
-    if len(bad):
-        raise ValueError(
-            f"s must be positive box side lengths; non-positive for batch item(s) {bad[:10].tolist()}"
-        )
-    return R, t, s, single
 
 
 def _prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> np.ndarray:

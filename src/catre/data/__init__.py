@@ -13,7 +13,9 @@ from .depth import backproject_pixels as backproject_pixels
 from .depth import load_depth as load_depth
 from .nocs import list_frames as list_frames
 from .nocs import read_frame as read_frame
+from .observation import FailReason as FailReason
 from .observation import FrameObservation as FrameObservation
+from .observation import ObservationError as ObservationError
 from .observation import ObservedPoints as ObservedPoints
 from .observation import ball_filter as ball_filter
 from .observation import ball_mask as ball_mask

@@ -26,11 +26,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from ..geometry.rotations import is_rotation
+from ..checks import check_rotations
 from .camera import Intrinsics
 from .depth import load_depth
 from .io import load_json
-from .nocs import ROTATION_ATOL
 from .types import Frame, ObjectAnnotation, ReadReport
 
 if TYPE_CHECKING:
@@ -46,6 +45,7 @@ __all__ = [
     "list_bop_frames",
     "load_bop_mesh",
     "load_bop_model",
+    "load_bop_prior_source",
     "load_models_info",
     "model_to_box_translation",
     "read_bop_frame",
@@ -158,18 +158,36 @@ def _read_ply(p: Path) -> Any:
     if not p.is_file():
         raise FileNotFoundError(f"model file not found: {p}")
     try:
-        return trimesh.load(p, process=False, force="mesh")
+        # force="mesh" would turn a faceless PLY into an empty mesh, dropping its vertices
+        model = trimesh.load(p, process=False)
+        if isinstance(model, trimesh.Scene):  # several geometries: one mesh of them all
+            model = trimesh.load(p, process=False, force="mesh")
+        return model
     except Exception as exc:
         raise ValueError(f"model file {p} cannot be read: {exc}") from exc
+
+
+def _has_faces(model: Any) -> bool:
+    return len(getattr(model, "vertices", [])) > 0 and len(getattr(model, "faces", [])) > 0
+
+
+def _scaled_vertices(model: Any, p: Path, unit_scale: float) -> np.ndarray:
+    v = np.asarray(getattr(model, "vertices", []), dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise ValueError(f"model file {p} has no vertices")
+    return v * unit_scale
+
+
+def _scaled_mesh(model: Any, unit_scale: float) -> trimesh.Trimesh:
+    import trimesh  # heavy import, only needed here
+
+    return trimesh.Trimesh(np.asarray(model.vertices, np.float64) * unit_scale, model.faces, process=False)
 
 
 def load_bop_model(path: str | os.PathLike[str], unit_scale: float = _MM) -> np.ndarray:
     """Vertices of a BOP model PLY -> ``(V, 3)`` float64 in metres (mm * ``unit_scale``)."""
     p = Path(path)
-    v = np.asarray(_read_ply(p).vertices, dtype=np.float64)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise ValueError(f"model file {p} has no vertices")
-    return v * unit_scale
+    return _scaled_vertices(_read_ply(p), p, unit_scale)
 
 
 def load_bop_mesh(path: str | os.PathLike[str], unit_scale: float = _MM) -> trimesh.Trimesh:
@@ -178,13 +196,28 @@ def load_bop_mesh(path: str | os.PathLike[str], unit_scale: float = _MM) -> trim
     Raises:
         FileNotFoundError / ValueError: missing file, unreadable file, no vertices or no faces.
     """
-    import trimesh  # heavy import, only needed here
-
     p = Path(path)
     mesh = _read_ply(p)
-    if len(getattr(mesh, "vertices", [])) == 0 or len(getattr(mesh, "faces", [])) == 0:
+    if not _has_faces(mesh):
         raise ValueError(f"model file {p} has no triangles (a mesh is needed)")
-    return trimesh.Trimesh(np.asarray(mesh.vertices, np.float64) * unit_scale, mesh.faces, process=False)
+    return _scaled_mesh(mesh, unit_scale)
+
+
+def load_bop_prior_source(
+    path: str | os.PathLike[str], unit_scale: float = _MM
+) -> trimesh.Trimesh | np.ndarray:
+    """What :func:`bop_instance_prior` samples for a BOP model PLY, the file read once.
+
+    Returns:
+        The mesh (vertices scaled by ``unit_scale``, default mm -> m) when the PLY has faces, else
+        its ``(V, 3)`` float64 vertices (a point-cloud model: its vertices are the samples).
+
+    Raises:
+        FileNotFoundError / ValueError: missing file, unreadable file or no vertices.
+    """
+    p = Path(path)
+    model = _read_ply(p)
+    return _scaled_mesh(model, unit_scale) if _has_faces(model) else _scaled_vertices(model, p, unit_scale)
 
 
 def model_to_box_translation(R: np.ndarray, t_m2c: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -350,8 +383,7 @@ def read_bop_gt(scene: BopScene, im_id: int) -> list[BopGtPose]:
         if not isinstance(e, Mapping) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(e):
             raise ValueError(f"{where}: expected cam_R_m2c, cam_t_m2c and obj_id")
         R = _floats(e["cam_R_m2c"], 9, f"{where} cam_R_m2c").reshape(3, 3)
-        if not bool(is_rotation(R, atol=ROTATION_ATOL)):
-            raise ValueError(f"{where}: cam_R_m2c is not a rotation (tolerance {ROTATION_ATOL})")
+        check_rotations(R, f"{where}: cam_R_m2c")
         t = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c")
         vf = None
         if infos is not None and "visib_fract" in infos[g]:
@@ -429,8 +461,7 @@ def read_bop_frame(
         info = models_info[oid]
         R = _floats(e["cam_R_m2c"], 9, f"{where} cam_R_m2c").reshape(3, 3)
         t_m2c = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c") * _MM
-        if not bool(is_rotation(R, atol=ROTATION_ATOL)):
-            raise ValueError(f"{where}: cam_R_m2c is not a rotation (tolerance {ROTATION_ATOL})")
+        check_rotations(R, f"{where}: cam_R_m2c")
         if inst_mask is not None:
             mp = d / "mask_visib" / f"{im_id:06d}_{g:06d}.png"
             m = _read_binary_mask(mp, (H, W))

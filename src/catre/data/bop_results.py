@@ -24,9 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry.rotations import is_rotation
+from ..checks import check_rotations
 from .io import load_json
-from .nocs import ROTATION_ATOL
 
 __all__ = [
     "BOP_CSV_HEADER",
@@ -119,8 +118,8 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
         FileNotFoundError: no such file.
         ValueError: naming the file and line: a missing/wrong header, a row without 7 columns,
             non-integer or negative ids, non-numbers, NaN/inf, an ``R`` that is not a rotation
-            (tolerance ``ROTATION_ATOL``), a negative time other than -1, or rows of one image
-            with different times.
+            (tolerance :data:`catre.checks.ROTATION_ATOL`), a negative time other than -1, or rows
+            of one image with different times.
     """
     p = Path(path)
     if not p.is_file():
@@ -147,8 +146,7 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
         t = _parse_floats(cols[5], 3, "t", where)
         time = float(_parse_floats(cols[6], 1, "time", where)[0])
         _check_time(time, where)
-        if not bool(is_rotation(R, atol=ROTATION_ATOL)):
-            raise ValueError(f"{where}: R is not a rotation (orthonormal, det +1; tolerance {ROTATION_ATOL})")
+        check_rotations(R, f"{where}: R")
         # BOP's running time is per image: one image with two times is a broken file
         first = times.setdefault((scene_id, im_id), (time, n))
         if first[0] != time:
@@ -181,8 +179,7 @@ def write_bop_results(path: str | os.PathLike[str], estimates: Iterable[BopEstim
         if not np.all(np.isfinite(vals)):
             raise ValueError(f"{where}: score, R or t contains NaN or inf")
         _check_time(float(e.time), where)
-        if not bool(is_rotation(e.R, atol=ROTATION_ATOL)):
-            raise ValueError(f"{where}: R is not a rotation (tolerance {ROTATION_ATOL})")
+        check_rotations(e.R, f"{where}: R")
         R = " ".join(_num(v) for v in e.R.reshape(-1))
         t = " ".join(_num(v) for v in e.t)
         rows.append(

@@ -16,7 +16,15 @@ from PIL import Image, UnidentifiedImageError
 
 from .camera import Intrinsics
 
-__all__ = ["backproject", "backproject_pixels", "load_depth"]
+__all__ = [
+    "as_mask",
+    "backproject",
+    "backproject_metres",
+    "backproject_pixels",
+    "depth_metres",
+    "intrinsics_params",
+    "load_depth",
+]
 
 
 def read_image(path: str | os.PathLike[str], what: str = "image") -> tuple[str, np.ndarray]:
@@ -67,8 +75,11 @@ def load_depth(path: str | os.PathLike[str]) -> np.ndarray:
     )
 
 
-def _intrinsics(K: np.ndarray | Intrinsics) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) from ``K: (3, 3)`` or an :class:`Intrinsics`, validated."""
+def intrinsics_params(K: np.ndarray | Intrinsics) -> tuple[float, float, float, float]:
+    """``(fx, fy, cx, cy)`` from ``K: (3, 3)`` or an :class:`Intrinsics`.
+
+    ValueError naming ``K`` for a wrong shape, NaN/inf or non-positive focal lengths.
+    """
     if isinstance(K, Intrinsics):
         return K.fx, K.fy, K.cx, K.cy
     Km = np.asarray(K, dtype=np.float64)
@@ -82,8 +93,13 @@ def _intrinsics(K: np.ndarray | Intrinsics) -> tuple[float, float, float, float]
     return fx, fy, cx, cy
 
 
-def _depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
-    """Validated depth in metres, ``(H, W)`` float64; 0 where there is no measurement."""
+def depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """``depth: (H, W)`` -> validated depth in metres ``(H, W)`` float64; 0 = no measurement.
+
+    Integer depth is divided by ``depth_scale`` (units per metre, e.g. 1000 for mm); float depth
+    is already metres and kept. ValueError naming ``depth`` / ``depth_scale`` for a wrong shape or
+    dtype, negative values, NaN/inf or a non-positive scale.
+    """
     d = np.asarray(depth)
     if d.ndim != 2:
         raise ValueError(f"depth must have shape (H, W), got {d.shape}")
@@ -103,8 +119,11 @@ def _depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
     return d.astype(np.float64, copy=False)
 
 
-def _mask(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
-    """Validated boolean mask ``(H, W)`` (nonzero = inside) or None."""
+def as_mask(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``mask: (H, W)`` bool or integer (nonzero = inside) -> ``(H, W)`` bool; None stays None.
+
+    ValueError naming ``mask`` unless its shape is ``shape`` (the depth's) and its dtype bool/integer.
+    """
     if mask is None:
         return None
     m = np.asarray(mask)
@@ -115,10 +134,19 @@ def _mask(mask: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
     return m.astype(bool, copy=False)
 
 
-def _backproject_metres(
+def backproject_metres(
     z: np.ndarray, intr: tuple[float, float, float, float], mask: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project already validated metric depth ``z: (H, W)``; returns ``(N, 3)`` and ``(N, 2)``."""
+    """:func:`backproject_pixels` on already validated inputs, no checks repeated.
+
+    Args:
+        z: (H, W) depth in metres (:func:`depth_metres`), 0 = no measurement.
+        intr: ``(fx, fy, cx, cy)`` (:func:`intrinsics_params`).
+        mask: (H, W) bool (:func:`as_mask`) or None for the whole image.
+
+    Returns:
+        points: (N, 3) float32 camera-frame points, pixels: (N, 2) int64 ``(v, u)``.
+    """
     fx, fy, cx, cy = intr
     valid = z > 0 if mask is None else (z > 0) & mask
     v, u = np.nonzero(valid)
@@ -146,9 +174,9 @@ def backproject_pixels(
         points: (N, 3) float32 camera-frame points in metres, in row-major pixel order.
         pixels: (N, 2) int64 ``(v, u)`` = (row, column) of each point.
     """
-    z = _depth_metres(depth, depth_scale)
-    m = _mask(mask, z.shape)
-    return _backproject_metres(z, _intrinsics(K), m)
+    z = depth_metres(depth, depth_scale)
+    m = as_mask(mask, z.shape)
+    return backproject_metres(z, intrinsics_params(K), m)
 
 
 def backproject(

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..geometry.rotations import is_rotation
+from ..checks import as_finite_array, check_rotations
 from ..geometry.symmetry import CATEGORIES
 from .camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
 from .depth import load_depth, read_image
@@ -43,8 +43,6 @@ __all__ = [
 
 #: NOCS mask value of background pixels.
 MASK_BACKGROUND = 255
-#: Tolerance of the orthonormality check on stored rotations (they are often float32).
-ROTATION_ATOL = 1e-3
 
 _FRAME_FILE = re.compile(r"^(\d+)_meta\.txt$")
 _SUFFIXES = ("_color.png", "_depth.png", "_mask.png", "_coord.png", "_meta.txt", "_label.pkl")
@@ -259,13 +257,6 @@ def list_frames(root: str | os.PathLike[str], split_file: str | os.PathLike[str]
     return out
 
 
-def _check_pose(R: np.ndarray, t: np.ndarray, where: str) -> None:
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-        raise ValueError(f"{where}: rotation/translation contains NaN or inf")
-    if not bool(is_rotation(R, atol=ROTATION_ATOL)):
-        raise ValueError(f"{where}: rotation is not orthonormal with det +1 (tolerance {ROTATION_ATOL})")
-
-
 def _label_objects(
     label: Mapping[str, Any],
     meta: Mapping[int, MetaLine],
@@ -293,7 +284,9 @@ def _label_objects(
             continue
         R = label["rotations"][i]
         t = label["translations"][i]
-        _check_pose(R, t, where)
+        # float64 copies for the checks only: the annotation keeps the label's own arrays
+        check_rotations(as_finite_array(R, f"{where}: rotation"), f"{where}: rotation")
+        as_finite_array(t, f"{where}: translation")
         scale = float(label["scales"][i])
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"{where}: NOCS scale must be positive and finite, got {scale}")

@@ -8,16 +8,20 @@ refinement iteration.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..checks import check_points, check_vec3
 from .camera import Intrinsics
-from .depth import _backproject_metres, _depth_metres, _intrinsics, _mask
+from .depth import as_mask, backproject_metres, depth_metres, intrinsics_params
 
 __all__ = [
+    "FailReason",
     "FrameObservation",
+    "ObservationError",
     "ObservedPoints",
     "ball_filter",
     "ball_mask",
@@ -33,22 +37,35 @@ def _as_rng(rng: RngLike) -> np.random.Generator:
     return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
 
 
-def _points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    p = np.asarray(points)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return p
+class FailReason(enum.StrEnum):
+    """Why one object was not observed or not refined; the value is a stable snake_case key."""
+
+    #: The object's mask has no pixels.
+    EMPTY_MASK = "empty_mask"
+    #: The depth is zero (no measurement) at every pixel of the mask.
+    NO_DEPTH = "no_depth"
+    #: No observed point lies in the ball around the initial translation, even grown.
+    NO_POINT_NEAR_INIT = "no_point_near_init"
+    #: Fewer observed points than the refiner needs.
+    TOO_FEW_POINTS = "too_few_points"
+    #: The object's initial translation or size is unusable (NaN/inf, zero size).
+    BAD_INIT = "bad_init"
+    #: The refined pose is no pose: a non-finite translation or a non-finite / non-positive size.
+    DIVERGED = "diverged"
+    #: No mask was found for the prediction (e.g. no detection or gt mask matches it).
+    NO_MASK = "no_mask"
 
 
-def _vec3(x: np.ndarray, name: str) -> np.ndarray:
-    v = np.asarray(x, dtype=np.float64)
-    if v.shape != (3,):
-        raise ValueError(f"{name} must have shape (3,), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return v
+class ObservationError(ValueError):
+    """An object's observation failed for ``reason`` (a :class:`FailReason`); the message says more."""
+
+    def __init__(self, reason: FailReason, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+    def __reduce__(self) -> tuple[type[ObservationError], tuple[FailReason, str]]:
+        # picklable (e.g. raised in a DataLoader worker) although __init__ takes two arguments
+        return type(self), (self.reason, str(self))
 
 
 def _check_ball(ratio: float, grow: float, max_tries: int) -> None:
@@ -83,11 +100,13 @@ def ball_mask(
         ratio_used: the ratio of the successful test.
 
     Raises:
-        ValueError: bad arguments, or still no point inside after ``max_tries`` tests.
+        ObservationError: (a ValueError) with reason ``NO_POINT_NEAR_INIT`` when still no point
+            is inside after ``max_tries`` tests.
+        ValueError: bad arguments.
     """
-    p = _points(points)
-    c = _vec3(center, "center")
-    s = _vec3(size, "size")
+    p = check_points(points)
+    c = check_vec3(center, "center")
+    s = check_vec3(size, "size")
     diag = float(np.linalg.norm(s))
     if not diag > 0:
         raise ValueError(f"size must have a positive norm, got {s.tolist()}")
@@ -102,10 +121,11 @@ def ball_mask(
             return keep, r
         r *= grow
     r_last = r / grow
-    raise ValueError(
+    raise ObservationError(
+        FailReason.NO_POINT_NEAR_INIT,
         f"ball_filter: no point within {r_last:.4g} * ||size|| = {r_last * diag:.4g} m of center "
         f"after {max_tries} tries (nearest point at {dist.min():.4g} m); the initial translation is "
-        "probably far from the observed object"
+        "probably far from the observed object",
     )
 
 
@@ -129,7 +149,7 @@ def sample_points(points: np.ndarray, n: int, rng: RngLike = None) -> np.ndarray
     (uses all the evidence, unlike pure drawing with replacement). ``rng`` is a numpy Generator or
     a seed; the same seed gives the same draw.
     """
-    p = _points(points)
+    p = check_points(points)
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     if len(p) == 0:
@@ -176,10 +196,12 @@ def _observe(
     """Core of :func:`observe_object` on already validated frame inputs."""
     n_pix = int(mask.sum())
     if n_pix == 0:
-        raise ValueError("mask has no pixels")
-    pts, _ = _backproject_metres(z, intr, mask)
+        raise ObservationError(FailReason.EMPTY_MASK, "mask has no pixels")
+    pts, _ = backproject_metres(z, intr, mask)
     if len(pts) == 0:
-        raise ValueError(f"depth is zero (no measurement) at all {n_pix} mask pixels")
+        raise ObservationError(
+            FailReason.NO_DEPTH, f"depth is zero (no measurement) at all {n_pix} mask pixels"
+        )
     ratio = float("nan")
     kept = pts
     if ball:
@@ -220,17 +242,18 @@ def observe_object(
         ball: apply the ball filter (the "no ball sampling" ablation turns it off).
 
     Raises:
-        ValueError: bad inputs, "mask has no pixels", zero depth everywhere in the mask, or no
-            point near ``t_init`` (see :func:`ball_mask`).
+        ObservationError: (a ValueError) "mask has no pixels", zero depth everywhere in the mask,
+            or no point near ``t_init`` (see :func:`ball_mask`); ``.reason`` says which.
+        ValueError: bad inputs.
     """
     _check_n(n_points)
-    z = _depth_metres(depth, depth_scale)
-    m = _mask(mask, z.shape)
+    z = depth_metres(depth, depth_scale)
+    m = as_mask(mask, z.shape)
     assert m is not None
-    t = _vec3(t_init, "t_init")
-    s = _vec3(s_init, "s_init")
+    t = check_vec3(t_init, "t_init")
+    s = check_vec3(s_init, "s_init")
     return _observe(
-        z, _intrinsics(K), m, t, s, n_points, _as_rng(rng), ball, ball_ratio, ball_grow, ball_max_tries
+        z, intrinsics_params(K), m, t, s, n_points, _as_rng(rng), ball, ball_ratio, ball_grow, ball_max_tries
     )
 
 
@@ -243,12 +266,14 @@ class FrameObservation:
         ok: (B,) bool, False where the observation failed.
         n_valid: (B,) int64 points available before resampling (0 when failed).
         errors: B entries, None for success, else the failure message.
+        reasons: B entries, None for success, else the :class:`FailReason` of ``errors``.
     """
 
     points: np.ndarray
     ok: np.ndarray
     n_valid: np.ndarray
     errors: list[str | None]
+    reasons: list[FailReason | None]
 
     def raise_if_failed(self) -> None:
         """Raise ``ValueError`` listing every failed object, if any."""
@@ -292,8 +317,8 @@ def observe_frame(
     _check_n(n_points)
     if ball:
         _check_ball(ball_ratio, ball_grow, ball_max_tries)
-    z = _depth_metres(depth, depth_scale)
-    intr = _intrinsics(K)
+    z = depth_metres(depth, depth_scale)
+    intr = intrinsics_params(K)
     m = np.asarray(masks)
     if m.ndim == 2:
         if instance_ids is None:
@@ -311,7 +336,7 @@ def observe_frame(
             raise ValueError("instance_ids is only used with an (H, W) label image, masks is (B, H, W)")
         if m.shape[1:] != z.shape:
             raise ValueError(f"masks must have shape (B, {z.shape[0]}, {z.shape[1]}), got {m.shape}")
-        mask_list = [_mask(mi, z.shape) for mi in m]
+        mask_list = [as_mask(mi, z.shape) for mi in m]
     else:
         raise ValueError(f"masks must have shape (B, H, W) or (H, W), got {m.shape}")
     B = len(mask_list)
@@ -327,13 +352,18 @@ def observe_frame(
     ok = np.zeros(B, dtype=bool)
     n_valid = np.zeros(B, dtype=np.int64)
     errors: list[str | None] = [None] * B
+    reasons: list[FailReason | None] = [None] * B
     for b, mb in enumerate(mask_list):
         try:
-            tb = _vec3(t[b], "t_init")
-            sb = _vec3(s[b], "s_init")
+            tb = check_vec3(t[b], "t_init")
+            sb = check_vec3(s[b], "s_init")
             obs = _observe(z, intr, mb, tb, sb, n_points, g, ball, ball_ratio, ball_grow, ball_max_tries)
+        except ObservationError as exc:
+            errors[b], reasons[b] = str(exc), exc.reason
+            continue
         except ValueError as exc:
-            errors[b] = str(exc)
+            # frame inputs are checked above: what is left is this object's init (NaN, zero size)
+            errors[b], reasons[b] = str(exc), FailReason.BAD_INIT
             continue
         points[b], ok[b], n_valid[b] = obs.points, True, obs.n_valid
-    return FrameObservation(points, ok, n_valid, errors)
+    return FrameObservation(points, ok, n_valid, errors, reasons)

@@ -26,6 +26,7 @@ __all__ = [
     "nocs_map",
     "pixel_rays",
     "render_scene",
+    "rotate_points",
     "shade_lambertian",
 ]
 
@@ -78,8 +79,11 @@ def pixel_rays(
     return v, u, d
 
 
-def _rotate(R: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """``R @ x_i`` for rows ``x: (N, 3)``; einsum because OpenBLAS is slow on (N, 3) @ (3, 3)."""
+def rotate_points(R: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Rotate the rows of ``x: (N, 3)`` by ``R: (3, 3)`` -> ``(N, 3)`` float64, ``R @ x_i`` each.
+
+    einsum because OpenBLAS is slow on ``(N, 3) @ (3, 3)``.
+    """
     return np.einsum("ij,nj->ni", R, np.asarray(x, dtype=np.float64))
 
 
@@ -115,7 +119,7 @@ def render_scene(
         T = np.asarray(T, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"meshes_with_poses[{i}]: pose must be a finite (4, 4) matrix, got {T.shape}")
-        verts.append(_rotate(T[:3, :3], mesh.vertices) + T[:3, 3])
+        verts.append(rotate_points(T[:3, :3], mesh.vertices) + T[:3, 3])
         faces.append(np.asarray(mesh.faces) + off)
         inst.append(np.full(len(mesh.faces), i, dtype=np.int32))
         off += len(mesh.vertices)
@@ -233,7 +237,7 @@ def nocs_map(
         if not m.any():
             continue
         T = np.asarray(T, dtype=float)
-        p = _rotate(T[:3, :3].T, result.points[m] - T[:3, 3])  # R^T (x - t)
+        p = rotate_points(T[:3, :3].T, result.points[m] - T[:3, 3])  # R^T (x - t)
         out[m] = p / float(s) + 0.5
     return out
 

@@ -31,11 +31,11 @@ from typing import Any, Literal
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from ..checks import ROTATION_ATOL
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from ..geometry.transforms import pose_from_srt
 from .io import load_json, load_pickle, natural_key
-from .nocs import ROTATION_ATOL
 from .types import ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -418,10 +418,10 @@ def _init_entry(
         raise ValueError(f"{where}: pose_est / scale_est contain NaN or inf")
     R, t = pose[:, :3], pose[:, 3]
     if not bool(is_rotation(R, atol=rot_atol)):
-        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        err = float(np.abs(R @ R.T - np.eye(3)).max())  # the metric of is_rotation
         raise ValueError(
             f"{where}: pose_est rotation is not orthonormal with det +1 "
-            f"(max |R^T R - I| = {err:.3g}, det = {np.linalg.det(R):.4g}, tolerance {rot_atol})"
+            f"(max |R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.4g}, tolerance {rot_atol})"
         )
     if not np.all(size > 0):
         raise ValueError(f"{where}: scale_est must be positive, got {size.tolist()}")

@@ -47,7 +47,7 @@ from tqdm import tqdm
 from catre.geometry.symmetry import CATEGORIES, category_id
 
 from .camera import REAL275, Intrinsics
-from .render import RenderResult, _rotate, apply_depth_noise, nocs_map, render_scene, shade_lambertian
+from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
 
 __all__ = [
@@ -390,8 +390,8 @@ def _albedo(
         m = res.instance == i
         alb[m] = o.part_colors[o.shape.face_parts[res.face[m]]]
     m = res.instance == n_obj  # table: grain along its local x, in table coordinates
-    pw = _rotate(R_wc, res.points[m]) + eye
-    pt = _rotate(scene.table_pose[:3, :3].T, pw - scene.table_pose[:3, 3])
+    pw = rotate_points(R_wc, res.points[m]) + eye
+    pt = rotate_points(scene.table_pose[:3, :3].T, pw - scene.table_pose[:3, 3])
     if scene.table_grain > 0:
         g = scene.table_grain
         shade = 1 + 0.12 * np.sin(2 * np.pi * g * (pt[:, 2] + 0.01 * np.sin(2 * np.pi * 3 * pt[:, 0])))
@@ -496,7 +496,7 @@ def render_frame(scene: Scene, frame_index: int, seed: int, config: SynthConfig 
 def _handle_fraction(o: SceneObject, T: np.ndarray, res: RenderResult, i: int, K: Intrinsics) -> float:
     """Visible handle pixels / handle pixels of the handle rendered alone (no occluders)."""
     assert o.handle_mesh is not None
-    x = _rotate(T[:3, :3], o.handle_mesh.vertices) + T[:3, 3]
+    x = rotate_points(T[:3, :3], o.handle_mesh.vertices) + T[:3, 3]
     if np.any(x[:, 2] <= 1e-3):
         window = None
     else:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry.rotations import _check_tail, geodesic_angle
+from ..geometry.rotations import check_trailing_shape, geodesic_angle
 from ..geometry.symmetry import symmetric_angle
 from ..geometry.transforms import object_to_camera
 
@@ -42,8 +42,8 @@ def rotation_error_deg(
 def translation_error_cm(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     """Euclidean translation error in cm of ``t_est, t_gt: (..., 3)`` metres -> ``(...)``."""
     t_est, t_gt = np.asarray(t_est, dtype=np.float64), np.asarray(t_gt, dtype=np.float64)
-    _check_tail(t_est, "t_est", (3,))
-    _check_tail(t_gt, "t_gt", (3,))
+    check_trailing_shape(t_est, "t_est", (3,))
+    check_trailing_shape(t_gt, "t_gt", (3,))
     return 100.0 * np.linalg.norm(t_est - t_gt, axis=-1)
 
 
@@ -73,8 +73,8 @@ def pose_errors(
 ) -> PoseErrors:
     """All pose errors of ``R_*: (..., 3, 3)``, ``t_*: (..., 3)`` metres (see :class:`PoseErrors`)."""
     R_est, R_gt = np.asarray(R_est, dtype=np.float64), np.asarray(R_gt, dtype=np.float64)
-    _check_tail(R_est, "R_est", (3, 3))
-    _check_tail(R_gt, "R_gt", (3, 3))
+    check_trailing_shape(R_est, "R_est", (3, 3))
+    check_trailing_shape(R_gt, "R_gt", (3, 3))
     cos = np.clip(np.sum(R_est * R_gt, axis=-2), -1.0, 1.0)  # column-wise dot products
     return PoseErrors(
         rot_deg=rotation_error_deg(R_est, R_gt, symmetric),

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .rotations import _check_tail
-from .transforms import Array, _backend, _prep, object_to_camera
+from .rotations import check_trailing_shape
+from .transforms import Array, as_backend_array, object_to_camera, torch_target
 
 __all__ = ["BOX_CORNER_SIGNS", "aabb_iou_3d", "box_axes", "box_corners", "transform_box"]
 
@@ -44,8 +44,8 @@ def box_corners(size: Array) -> Array:
 
     (NOCS returns them transposed, ``(3, 8)``; here points are rows.)
     """
-    size = _prep(size, "size", _backend(size))
-    _check_tail(size, "size", (3,))
+    size = as_backend_array(size, "size", torch_target(size))
+    check_trailing_shape(size, "size", (3,))
     return _const(BOX_CORNER_SIGNS, size) * (size[..., None, :] / 2)
 
 
@@ -57,8 +57,8 @@ def box_axes(size: Array, length: float = 0.5) -> Array:
     :func:`box_corners`), i.e. on the side-1 box of the other shape priors when
     ``size = 1``; ``length=1`` gives "unit axes scaled by size" (spec §3) literally.
     """
-    size = _prep(size, "size", _backend(size))
-    _check_tail(size, "size", (3,))
+    size = as_backend_array(size, "size", torch_target(size))
+    check_trailing_shape(size, "size", (3,))
     pts = np.concatenate([np.zeros((1, 3)), np.eye(3)], axis=0)
     return _const(pts, size) * (size[..., None, :] * length)
 
@@ -66,8 +66,8 @@ def box_axes(size: Array, length: float = 0.5) -> Array:
 def transform_box(size: Array, R: Array, t: Array) -> Array:
     """Camera-frame corners ``R @ c + t`` of the box of ``size``: ``size: (..., 3)``,
     ``R: (..., 3, 3)``, ``t: (..., 3)`` (broadcast) -> ``(..., 8, 3)``."""
-    ref = _backend(size, R, t)
-    size = _prep(size, "size", ref)
+    ref = torch_target(size, R, t)
+    size = as_backend_array(size, "size", ref)
     return object_to_camera(box_corners(size), R, t)
 
 
@@ -78,10 +78,10 @@ def aabb_iou_3d(corners1: Array, corners2: Array) -> Array:
     corners of :func:`transform_box`; batch dimensions broadcast) -> ``(...)`` in
     ``[0, 1]``. Two empty (zero-volume) boxes have IoU 0.
     """
-    ref = _backend(corners1, corners2)
-    c1, c2 = _prep(corners1, "corners1", ref), _prep(corners2, "corners2", ref)
+    ref = torch_target(corners1, corners2)
+    c1, c2 = as_backend_array(corners1, "corners1", ref), as_backend_array(corners2, "corners2", ref)
     for c, name in ((c1, "corners1"), (c2, "corners2")):
-        _check_tail(c, name, (3,))
+        check_trailing_shape(c, name, (3,))
         if c.ndim < 2 or c.shape[-2] == 0:
             raise ValueError(f"{name} must have shape (..., K, 3) with K >= 1, got {tuple(c.shape)}")
     if ref is None:

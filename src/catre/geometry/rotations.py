@@ -23,7 +23,10 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "as_float_array",
+    "as_float_tensor",
     "axis_angle_to_matrix",
+    "check_trailing_shape",
     "euler_to_matrix",
     "geodesic_angle",
     "geodesic_angle_torch",
@@ -48,15 +51,23 @@ def _shape_str(tail: tuple[int, ...]) -> str:
     return "(..., " + ", ".join(str(d) for d in tail) + ")"
 
 
-def _check_tail(x: np.ndarray | torch.Tensor, name: str, tail: tuple[int, ...]) -> None:
-    """Raise ValueError unless ``x.shape`` ends with ``tail``."""
+def check_trailing_shape(x: np.ndarray | torch.Tensor, name: str, tail: tuple[int, ...]) -> None:
+    """Raise ValueError naming ``name`` unless ``x: (..., *tail)``, i.e. its shape ends with ``tail``.
+
+    E.g. ``tail=(3, 3)`` accepts ``(3, 3)`` and ``(B, 3, 3)``; numpy arrays and tensors alike.
+    """
     shape = tuple(x.shape)
     if len(shape) < len(tail) or shape[len(shape) - len(tail) :] != tail:
         raise ValueError(f"{name} must have shape {_shape_str(tail)}, got {shape}")
 
 
-def _as_float_np(x: object, name: str) -> np.ndarray:
-    """Convert to a floating numpy array (float64 unless already floating)."""
+def as_float_array(x: object, name: str) -> np.ndarray:
+    """``x`` (array, tensor or nested sequence, any shape ``(...)``) as a floating numpy array ``(...)``.
+
+    Floating dtypes are kept, anything else becomes float64; tensors are detached and moved to
+    the CPU. Values are not checked (NaN stays NaN). ValueError naming ``name`` for ragged or
+    non-numeric input.
+    """
     if isinstance(x, torch.Tensor):
         x = x.detach().cpu().numpy()
     try:
@@ -70,8 +81,12 @@ def _as_float_np(x: object, name: str) -> np.ndarray:
     return arr
 
 
-def _as_float_torch(x: object, name: str) -> torch.Tensor:
-    """Convert to a floating tensor (keeps tensors, device and dtype when floating)."""
+def as_float_tensor(x: object, name: str) -> torch.Tensor:
+    """``x`` (tensor, array or nested sequence, any shape ``(...)``) as a floating tensor ``(...)``.
+
+    Floating tensors are returned as they are (same device and dtype); others are cast to the
+    default dtype. ValueError naming ``name`` when ``x`` cannot be converted.
+    """
     if not isinstance(x, torch.Tensor):
         try:
             x = torch.as_tensor(np.asarray(x))
@@ -113,8 +128,8 @@ def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     Degenerate inputs (``a = 0`` or ``b`` parallel to ``a``) give a non-rotation (zero
     columns) rather than an error because this runs inside the network forward pass.
     """
-    d6 = _as_float_torch(d6, "d6")
-    _check_tail(d6, "d6", (6,))
+    d6 = as_float_tensor(d6, "d6")
+    check_trailing_shape(d6, "d6", (6,))
     a, b = d6[..., :3], d6[..., 3:]
     x = F.normalize(a, dim=-1)
     z = F.normalize(torch.linalg.cross(x, b, dim=-1), dim=-1)
@@ -128,8 +143,8 @@ def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
     Returns ``[R[..., :, 0], R[..., :, 1]]`` (first two columns), so that
     ``rot6d_to_matrix(matrix_to_rot6d(R)) == R`` for rotations.
     """
-    R = _as_float_torch(R, "R")
-    _check_tail(R, "R", (3, 3))
+    R = as_float_tensor(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
     return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
@@ -138,8 +153,8 @@ def rot6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
 
     Raises ValueError for degenerate inputs (``|a| = 0`` or ``b`` parallel to ``a``).
     """
-    d6 = _as_float_np(d6, "d6")
-    _check_tail(d6, "d6", (6,))
+    d6 = as_float_array(d6, "d6")
+    check_trailing_shape(d6, "d6", (6,))
     a, b = d6[..., :3], d6[..., 3:]
     na = np.linalg.norm(a, axis=-1, keepdims=True)
     if np.any(na <= 1e-12):
@@ -156,8 +171,8 @@ def rot6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
 
 def matrix_to_rot6d_np(R: np.ndarray) -> np.ndarray:
     """Numpy twin of :func:`matrix_to_rot6d`: ``R: (..., 3, 3)`` -> ``(..., 6)``."""
-    R = _as_float_np(R, "R")
-    _check_tail(R, "R", (3, 3))
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
     return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
 
 
@@ -170,10 +185,10 @@ def geodesic_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     ``[-1, 1]``; equal to ``arccos(clip((trace - 1) / 2))`` for rotations but accurate
     near 0 and pi.
     """
-    R1 = _as_float_np(R1, "R1")
-    R2 = _as_float_np(R2, "R2")
-    _check_tail(R1, "R1", (3, 3))
-    _check_tail(R2, "R2", (3, 3))
+    R1 = as_float_array(R1, "R1")
+    R2 = as_float_array(R2, "R2")
+    check_trailing_shape(R1, "R1", (3, 3))
+    check_trailing_shape(R2, "R2", (3, 3))
     M = R1 @ np.swapaxes(R2, -1, -2)
     cos = np.clip((np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
     v = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
@@ -187,10 +202,10 @@ def geodesic_angle_torch(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     Uses the clamped ``atan2`` form, so the value is accurate near 0 and pi and the
     gradient stays finite even at ``R1 == R2`` (where ``arccos`` has an infinite slope).
     """
-    R1 = _as_float_torch(R1, "R1")
-    R2 = _as_float_torch(R2, "R2").to(R1)
-    _check_tail(R1, "R1", (3, 3))
-    _check_tail(R2, "R2", (3, 3))
+    R1 = as_float_tensor(R1, "R1")
+    R2 = as_float_tensor(R2, "R2").to(R1)
+    check_trailing_shape(R1, "R1", (3, 3))
+    check_trailing_shape(R2, "R2", (3, 3))
     M = R1 @ R2.transpose(-1, -2)
     cos = ((M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
     v = torch.stack(
@@ -219,8 +234,8 @@ def _unit_axis(axis: np.ndarray | str, name: str = "axis") -> np.ndarray:
         if axis.lower() not in _AXES:
             raise ValueError(f"{name} must be 'x', 'y', 'z' or a 3-vector, got {axis!r}")
         return np.asarray(_AXES[axis.lower()])
-    a = _as_float_np(axis, name)
-    _check_tail(a, name, (3,))
+    a = as_float_array(axis, name)
+    check_trailing_shape(a, name, (3,))
     _check_finite_np(a, name)
     n = np.linalg.norm(a, axis=-1, keepdims=True)
     if np.any(n <= 1e-12):
@@ -235,7 +250,7 @@ def axis_angle_to_matrix(axis: np.ndarray | str, angle: np.ndarray | float) -> n
     ``angle: (...)`` or scalar; both broadcast -> ``(..., 3, 3)``.
     """
     u = _unit_axis(axis, "axis")
-    ang = _as_float_np(angle, "angle")
+    ang = as_float_array(angle, "angle")
     _check_finite_np(ang, "angle")
     try:
         rotvec = u * ang[..., None]
@@ -258,8 +273,8 @@ def matrix_to_axis_angle(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ``R: (..., 3, 3)`` must be a rotation (ValueError otherwise). For the identity the
     axis is arbitrary and returned as ``[1, 0, 0]``.
     """
-    R = _as_float_np(R, "R")
-    _check_tail(R, "R", (3, 3))
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
     _check_rotation_np(R, "R")
     batch = R.shape[:-2]
     rv = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
@@ -276,8 +291,8 @@ def euler_to_matrix(angles: np.ndarray, seq: str = "xyz", degrees: bool = False)
     ``seq`` follows scipy: lowercase = extrinsic (fixed axes, e.g. ``"xyz"`` means
     ``Rz @ Ry @ Rx``), uppercase = intrinsic. Radians unless ``degrees=True``.
     """
-    a = _as_float_np(angles, "angles")
-    _check_tail(a, "angles", (3,))
+    a = as_float_array(angles, "angles")
+    check_trailing_shape(a, "angles", (3,))
     _check_finite_np(a, "angles")
     batch = a.shape[:-1]
     try:
@@ -292,8 +307,8 @@ def matrix_to_euler(R: np.ndarray, seq: str = "xyz", degrees: bool = False) -> n
 
     ``R: (..., 3, 3)`` (must be a rotation) -> ``(..., 3)``.
     """
-    R = _as_float_np(R, "R")
-    _check_tail(R, "R", (3, 3))
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
     _check_rotation_np(R, "R")
     batch = R.shape[:-2]
     try:
@@ -312,8 +327,8 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
 
     SVD ``M = U S V^T``, ``R = U diag(1, 1, det(U V^T)) V^T`` so that ``det R = +1``.
     """
-    M = _as_float_np(M, "M")
-    _check_tail(M, "M", (3, 3))
+    M = as_float_array(M, "M")
+    check_trailing_shape(M, "M", (3, 3))
     _check_finite_np(M, "M")
     U, _, Vt = np.linalg.svd(M)
     d = np.sign(np.linalg.det(U @ Vt))
@@ -326,15 +341,19 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
 def is_rotation(R: np.ndarray, atol: float = 1e-6) -> np.ndarray:
     """Whether each ``R: (..., 3, 3)`` is a rotation -> bool array ``(...)``.
 
-    True when ``max|R^T R - I| <= atol`` and ``|det R - 1| <= atol``.
+    The package's one definition (:func:`catre.checks.check_rotations` raises on it): True when
+    ``max|R R^T - I| <= atol`` and ``det R > 0`` (orthonormality within ``atol`` already keeps
+    ``|det R|`` within a few ``atol`` of 1, so only the sign is left to test). NaN or inf entries
+    give False.
     """
-    R = _as_float_np(R, "R")
-    _check_tail(R, "R", (3, 3))
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
     if atol < 0:
         raise ValueError(f"atol must be >= 0, got {atol}")
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
-    det = np.linalg.det(R)
-    return np.asarray((err <= atol) & (np.abs(det - 1.0) <= atol))
+    with np.errstate(invalid="ignore"):  # NaN/inf input: the comparisons below say False
+        err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1))
+        det = np.linalg.det(R)
+    return np.asarray((err <= atol) & (det > 0))
 
 
 def perturb_rotation(
@@ -352,9 +371,9 @@ def perturb_rotation(
     extrinsic xyz Euler angles, each ~ N(0, angle_std) and clipped to ``max_angle``
     (the gdrnpp/CATRE ``aug_poses_normal`` style). Returns ``(..., 3, 3)``.
     """
-    R = _as_float_np(R, "R")
-    _check_tail(R, "R", (3, 3))
-    std = _as_float_np(angle_std, "angle_std")
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
+    std = as_float_array(angle_std, "angle_std")
     if np.any(std < 0) or not np.all(np.isfinite(std)):
         raise ValueError(f"angle_std must be finite and >= 0, got {angle_std!r}")
     if max_angle is not None and not max_angle >= 0:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .rotations import _as_float_np, _as_float_torch, _check_tail, rotation_about_axis
+from .rotations import as_float_array, as_float_tensor, check_trailing_shape, rotation_about_axis
 
 Array = np.ndarray | torch.Tensor
 
@@ -87,10 +87,10 @@ def align_symmetric(R_gt: np.ndarray, R_est: np.ndarray) -> np.ndarray:
     of ``trace(R_est^T R_gt Ry(θ))`` (i.e. the minimiser of the geodesic angle). The
     remaining angle equals :func:`symmetric_angle` ``(R_gt, R_est)``.
     """
-    R_gt = _as_float_np(R_gt, "R_gt")
-    R_est = _as_float_np(R_est, "R_est")
-    _check_tail(R_gt, "R_gt", (3, 3))
-    _check_tail(R_est, "R_est", (3, 3))
+    R_gt = as_float_array(R_gt, "R_gt")
+    R_est = as_float_array(R_est, "R_est")
+    check_trailing_shape(R_gt, "R_gt", (3, 3))
+    check_trailing_shape(R_est, "R_est", (3, 3))
     c, s = _best_y_angle_terms(R_gt, R_est)
     theta = np.arctan2(s, c)
     cos, sin = np.cos(theta), np.sin(theta)
@@ -102,10 +102,10 @@ def align_symmetric(R_gt: np.ndarray, R_est: np.ndarray) -> np.ndarray:
 def align_symmetric_torch(R_gt: torch.Tensor, R_est: torch.Tensor) -> torch.Tensor:
     """Torch variant of :func:`align_symmetric`: ``R_gt, R_est: (..., 3, 3)`` ->
     ``(..., 3, 3)``. Differentiable in ``R_gt``; callers usually detach ``θ*``'s inputs."""
-    R_gt = _as_float_torch(R_gt, "R_gt")
-    R_est = _as_float_torch(R_est, "R_est").to(R_gt)
-    _check_tail(R_gt, "R_gt", (3, 3))
-    _check_tail(R_est, "R_est", (3, 3))
+    R_gt = as_float_tensor(R_gt, "R_gt")
+    R_est = as_float_tensor(R_est, "R_est").to(R_gt)
+    check_trailing_shape(R_gt, "R_gt", (3, 3))
+    check_trailing_shape(R_est, "R_est", (3, 3))
     c, s = _best_y_angle_terms(R_gt, R_est)
     theta = torch.atan2(s, c)
     cos, sin = torch.cos(theta), torch.sin(theta)
@@ -121,20 +121,20 @@ def symmetric_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     objects (spec §7). Uses ``atan2(|y1 x y2|, y1 . y2)`` (accurate near 0 and pi, no
     normalisation needed).
     """
-    R1 = _as_float_np(R1, "R1")
-    R2 = _as_float_np(R2, "R2")
-    _check_tail(R1, "R1", (3, 3))
-    _check_tail(R2, "R2", (3, 3))
+    R1 = as_float_array(R1, "R1")
+    R2 = as_float_array(R2, "R2")
+    check_trailing_shape(R1, "R1", (3, 3))
+    check_trailing_shape(R2, "R2", (3, 3))
     y1, y2 = np.broadcast_arrays(R1[..., :, 1], R2[..., :, 1])
     return np.arctan2(np.linalg.norm(np.cross(y1, y2), axis=-1), (y1 * y2).sum(-1))
 
 
 def symmetric_angle_torch(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     """Torch variant of :func:`symmetric_angle`: ``R1, R2: (..., 3, 3)`` -> ``(...)``."""
-    R1 = _as_float_torch(R1, "R1")
-    R2 = _as_float_torch(R2, "R2").to(R1)
-    _check_tail(R1, "R1", (3, 3))
-    _check_tail(R2, "R2", (3, 3))
+    R1 = as_float_tensor(R1, "R1")
+    R2 = as_float_tensor(R2, "R2").to(R1)
+    check_trailing_shape(R1, "R1", (3, 3))
+    check_trailing_shape(R2, "R2", (3, 3))
     y1, y2 = torch.broadcast_tensors(R1[..., :, 1], R2[..., :, 1])
     cross = torch.linalg.cross(y1, y2, dim=-1)
     return torch.atan2(torch.linalg.vector_norm(cross, dim=-1), (y1 * y2).sum(-1))

@@ -15,29 +15,36 @@ from typing import Any
 import numpy as np
 import torch
 
-from .rotations import _as_float_np, _check_tail
+from .rotations import as_float_array, check_trailing_shape
 
 __all__ = [
+    "TorchTarget",
+    "as_backend_array",
     "camera_to_object",
     "compose_rt",
     "decompose_rt",
     "object_to_camera",
     "pose_from_srt",
     "srt_from_pose",
+    "torch_target",
 ]
 
 Array = np.ndarray | torch.Tensor
 
 
-class _Torch:
-    """Target dtype/device when at least one argument is a tensor."""
+class TorchTarget:
+    """Where a mixed numpy/torch call computes: the tensors' promoted dtype and first device."""
 
     def __init__(self, dtype: torch.dtype, device: torch.device) -> None:
         self.dtype, self.device = dtype, device
 
 
-def _backend(*xs: Any) -> _Torch | None:
-    """Torch target (promoted floating dtype, first tensor's device), or None for numpy."""
+def torch_target(*xs: Any) -> TorchTarget | None:
+    """The backend of a call on the arguments ``xs`` (arrays, tensors or scalars, any shapes).
+
+    A :class:`TorchTarget` (promoted floating dtype of the tensors, else the default dtype; the
+    first tensor's device) when any argument is a ``torch.Tensor``, else None for numpy.
+    """
     tensors = [x for x in xs if isinstance(x, torch.Tensor)]
     if not tensors:
         return None
@@ -45,13 +52,17 @@ def _backend(*xs: Any) -> _Torch | None:
     for x in tensors:
         if torch.is_floating_point(x):
             dtype = x.dtype if dtype is None else torch.promote_types(dtype, x.dtype)
-    return _Torch(dtype or torch.get_default_dtype(), tensors[0].device)
+    return TorchTarget(dtype or torch.get_default_dtype(), tensors[0].device)
 
 
-def _prep(x: Any, name: str, ref: _Torch | None) -> Array:
-    """Convert ``x`` to a float array of the chosen backend."""
+def as_backend_array(x: Any, name: str, ref: TorchTarget | None) -> Array:
+    """``x: (...)`` as a float array of the backend ``ref`` from :func:`torch_target` -> ``(...)``.
+
+    ``ref`` None: a numpy array (:func:`~catre.geometry.rotations.as_float_array`); else a tensor
+    of ``ref``'s dtype and device. ValueError naming ``name`` when ``x`` cannot be converted.
+    """
     if ref is None:
-        return _as_float_np(x, name)
+        return as_float_array(x, name)
     if isinstance(x, torch.Tensor):
         return x.to(dtype=ref.dtype, device=ref.device)
     try:
@@ -64,7 +75,7 @@ def _scale_rows(s: Array, name: str) -> Array:
     """Scale ``s`` (scalar or ``(..., 3)``) shaped to broadcast against ``(..., N, 3)``."""
     if s.ndim == 0:
         return s
-    _check_tail(s, name, (3,))
+    check_trailing_shape(s, name, (3,))
     return s[..., None, :]
 
 
@@ -78,13 +89,13 @@ def object_to_camera(p: Array, R: Array, t: Array, s: Array | float = 1.0) -> Ar
     ``p: (..., N, 3)``, ``R: (..., 3, 3)``, ``t: (..., 3)``, ``s: (..., 3)`` or scalar
     (batch dimensions broadcast) -> ``x: (..., N, 3)``.
     """
-    ref = _backend(p, R, t, s)
-    p, R, t, s = (_prep(v, n, ref) for v, n in ((p, "p"), (R, "R"), (t, "t"), (s, "s")))
-    _check_tail(p, "p", (3,))
+    ref = torch_target(p, R, t, s)
+    p, R, t, s = (as_backend_array(v, n, ref) for v, n in ((p, "p"), (R, "R"), (t, "t"), (s, "s")))
+    check_trailing_shape(p, "p", (3,))
     if p.ndim < 2:
         raise ValueError(f"p must have shape (..., N, 3), got {tuple(p.shape)}")
-    _check_tail(R, "R", (3, 3))
-    _check_tail(t, "t", (3,))
+    check_trailing_shape(R, "R", (3, 3))
+    check_trailing_shape(t, "t", (3,))
     return (_scale_rows(s, "s") * p) @ R.swapaxes(-1, -2) + t[..., None, :]
 
 
@@ -94,13 +105,13 @@ def camera_to_object(x: Array, R: Array, t: Array, s: Array | float = 1.0) -> Ar
     ``x: (..., N, 3)``, ``R: (..., 3, 3)`` (a rotation), ``t: (..., 3)``,
     ``s: (..., 3)`` or scalar, non-zero -> ``p: (..., N, 3)``.
     """
-    ref = _backend(x, R, t, s)
-    x, R, t, s = (_prep(v, n, ref) for v, n in ((x, "x"), (R, "R"), (t, "t"), (s, "s")))
-    _check_tail(x, "x", (3,))
+    ref = torch_target(x, R, t, s)
+    x, R, t, s = (as_backend_array(v, n, ref) for v, n in ((x, "x"), (R, "R"), (t, "t"), (s, "s")))
+    check_trailing_shape(x, "x", (3,))
     if x.ndim < 2:
         raise ValueError(f"x must have shape (..., N, 3), got {tuple(x.shape)}")
-    _check_tail(R, "R", (3, 3))
-    _check_tail(t, "t", (3,))
+    check_trailing_shape(R, "R", (3, 3))
+    check_trailing_shape(t, "t", (3,))
     if _any(s == 0):
         raise ValueError("s must be non-zero (cannot undo a zero scale)")
     # row-vector form: (x - t) @ R == (R^T (x - t))^T
@@ -110,10 +121,10 @@ def camera_to_object(x: Array, R: Array, t: Array, s: Array | float = 1.0) -> Ar
 def compose_rt(R: Array, t: Array) -> Array:
     """``R: (..., 3, 3)`` (any 3x3 block, e.g. scaled) and ``t: (..., 3)`` -> ``T: (..., 4, 4)``
     with last row ``[0, 0, 0, 1]`` (batch dimensions broadcast)."""
-    ref = _backend(R, t)
-    R, t = _prep(R, "R", ref), _prep(t, "t", ref)
-    _check_tail(R, "R", (3, 3))
-    _check_tail(t, "t", (3,))
+    ref = torch_target(R, t)
+    R, t = as_backend_array(R, "R", ref), as_backend_array(t, "t", ref)
+    check_trailing_shape(R, "R", (3, 3))
+    check_trailing_shape(t, "t", (3,))
     if ref is None:
         batch = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
         top = np.concatenate(
@@ -130,8 +141,8 @@ def compose_rt(R: Array, t: Array) -> Array:
 def decompose_rt(T: Array) -> tuple[Array, Array]:
     """``T: (..., 4, 4)`` or ``(..., 3, 4)`` -> ``(R: (..., 3, 3), t: (..., 3))`` (copies of the
     blocks; any scale in the 3x3 block is kept, see :func:`pose_from_srt` to remove it)."""
-    ref = _backend(T)
-    T = _prep(T, "T", ref)
+    ref = torch_target(T)
+    T = as_backend_array(T, "T", ref)
     if T.ndim < 2 or tuple(T.shape[-2:]) not in ((4, 4), (3, 4)):
         raise ValueError(f"T must have shape (..., 4, 4) or (..., 3, 4), got {tuple(T.shape)}")
     R, t = T[..., :3, :3], T[..., :3, 3]
@@ -147,11 +158,11 @@ def srt_from_pose(R: Array, t: Array, s: Array) -> tuple[Array, Array]:
     ``(RT: (..., 4, 4), scales: (..., 3))`` where the rotation block of ``RT`` is
     ``nocs_scale * R``, ``nocs_scale = ||s||`` (box diagonal) and ``scales = s / nocs_scale``.
     """
-    ref = _backend(R, t, s)
-    R, t, s = _prep(R, "R", ref), _prep(t, "t", ref), _prep(s, "s", ref)
-    _check_tail(R, "R", (3, 3))
-    _check_tail(t, "t", (3,))
-    _check_tail(s, "s", (3,))
+    ref = torch_target(R, t, s)
+    R, t, s = as_backend_array(R, "R", ref), as_backend_array(t, "t", ref), as_backend_array(s, "s", ref)
+    check_trailing_shape(R, "R", (3, 3))
+    check_trailing_shape(t, "t", (3,))
+    check_trailing_shape(s, "s", (3,))
     if ref is None:
         diag = np.linalg.norm(s, axis=-1)
     else:
@@ -169,11 +180,11 @@ def pose_from_srt(RT: Array, scales: Array) -> tuple[Array, Array, Array]:
     size: (..., 3))`` with ``scale = cbrt(det(RT[:3, :3]))``, ``R = RT[:3, :3] / scale``,
     ``size = scales * scale`` (spec §8). Raises ValueError if ``det <= 0``.
     """
-    ref = _backend(RT, scales)
-    RT, scales = _prep(RT, "RT", ref), _prep(scales, "scales", ref)
+    ref = torch_target(RT, scales)
+    RT, scales = as_backend_array(RT, "RT", ref), as_backend_array(scales, "scales", ref)
     if RT.ndim < 2 or tuple(RT.shape[-2:]) not in ((4, 4), (3, 4)):
         raise ValueError(f"RT must have shape (..., 4, 4) or (..., 3, 4), got {tuple(RT.shape)}")
-    _check_tail(scales, "scales", (3,))
+    check_trailing_shape(scales, "scales", (3,))
     M, t = RT[..., :3, :3], RT[..., :3, 3]
     if ref is None:
         det = np.linalg.det(M)

@@ -1,0 +1,141 @@
+"""Input checks shared by the whole package: numeric arrays, rotations, poses, point clouds.
+
+Every check raises ``ValueError`` whose message starts with the name of the argument it checks
+(``name``), so an error always says which input is wrong. What counts as a rotation is defined
+once, by :func:`catre.geometry.rotations.is_rotation`; :func:`check_rotations` raises on it with
+the package tolerance :data:`ROTATION_ATOL`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from .geometry.rotations import as_float_array, check_trailing_shape, is_rotation
+
+__all__ = [
+    "ROTATION_ATOL",
+    "as_finite_array",
+    "check_points",
+    "check_pose",
+    "check_rotations",
+    "check_vec3",
+]
+
+#: Tolerance on ``max|R R^T - I|`` for rotations given to catre (stored ones are often float32).
+ROTATION_ATOL = 1e-3
+
+
+def _as_float64(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}: {exc}") from exc
+
+
+def as_finite_array(x: Any, name: str) -> np.ndarray:
+    """``x`` (numpy array, torch tensor or nested sequence, any shape ``(...)``) -> ``(...)`` float64.
+
+    Raises:
+        ValueError: naming ``name``, when ``x`` is not numeric (or ragged) or holds NaN / inf.
+    """
+    a = _as_float64(x, name)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+def check_rotations(R: Any, name: str = "R") -> None:
+    """Raise unless every matrix of ``R: (3, 3)`` or ``(..., 3, 3)`` is a rotation.
+
+    A rotation is orthonormal within :data:`ROTATION_ATOL` with a positive determinant
+    (:func:`~catre.geometry.rotations.is_rotation`); NaN / inf entries fail.
+
+    Raises:
+        ValueError: naming ``name``, for a shape not ending in ``(3, 3)`` or any non-rotation;
+            for a batch the message lists the bad batch items (the first 10).
+    """
+    Rf = as_float_array(R, name)
+    check_trailing_shape(Rf, name, (3, 3))
+    ok = is_rotation(Rf, atol=ROTATION_ATOL)
+    if np.all(ok):
+        return
+    msg = f"{name} is not a rotation matrix (orthonormal within {ROTATION_ATOL:g}, det +1)"
+    if Rf.ndim == 2:
+        raise ValueError(msg)
+    bad = np.argwhere(~ok)
+    items = bad[:, 0].tolist() if Rf.ndim == 3 else [tuple(i) for i in bad.tolist()]
+    more = f" and {len(bad) - 10} more" if len(bad) > 10 else ""
+    raise ValueError(f"{msg} for batch item(s) {items[:10]}{more}")
+
+
+def check_pose(R: Any, t: Any, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Validate one pose or a batch of B poses (rotation, translation, box size).
+
+    Args:
+        R: ``(3, 3)`` or ``(B, 3, 3)`` rotations (:func:`check_rotations`), B >= 1.
+        t: ``(3,)`` or ``(B, 3)`` translations.
+        s: ``(3,)`` or ``(B, 3)`` box side lengths, all positive.
+
+    Returns:
+        ``(R (B, 3, 3), t (B, 3), s (B, 3), single)``, float64, with ``B = 1`` and
+        ``single = True`` when ``R`` was one ``(3, 3)`` matrix.
+
+    Raises:
+        ValueError: naming ``R``, ``t`` or ``s``: non-numeric, NaN/inf, shapes that do not match,
+            an empty batch, a non-rotation or a non-positive size.
+    """
+    R, t, s = as_finite_array(R, "R"), as_finite_array(t, "t"), as_finite_array(s, "s")
+    single = R.ndim == 2
+    if single:
+        R, t, s = R[None], t[None] if t.ndim == 1 else t, s[None] if s.ndim == 1 else s
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"R must have shape (3, 3) or (B, 3, 3), got {R.shape}")
+    B = len(R)
+    if B == 0:
+        raise ValueError("R is an empty batch")
+    if t.shape != (B, 3):
+        raise ValueError(f"t must have shape {(3,) if single else (B, 3)} to match R, got {t.shape}")
+    if s.shape != (B, 3):
+        raise ValueError(f"s must have shape {(3,) if single else (B, 3)} to match R, got {s.shape}")
+    check_rotations(R, "R")
+    bad = np.flatnonzero((s <= 0).any(axis=1))
+    if len(bad):
+        raise ValueError(
+            f"s must be positive box side lengths; non-positive for batch item(s) {bad[:10].tolist()}"
+        )
+    return R, t, s, single
+
+
+def check_points(points: Any, name: str = "points") -> np.ndarray:
+    """``points: (N, 3)`` (N may be 0) -> the same points as a numpy array, dtype kept.
+
+    Raises:
+        ValueError: naming ``name``, for a non-numeric array, another shape, or NaN / inf.
+    """
+    p = np.asarray(points)
+    if p.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must be a numeric array, got dtype {p.dtype}")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return p
+
+
+def check_vec3(x: Any, name: str) -> np.ndarray:
+    """``x: (3,)`` (array, tensor or sequence) -> ``(3,)`` float64.
+
+    Raises:
+        ValueError: naming ``name``, for non-numeric input, another shape, or NaN / inf.
+    """
+    v = _as_float64(x, name)
+    if v.shape != (3,):
+        raise ValueError(f"{name} must have shape (3,), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return v
