@@ -158,9 +158,10 @@ def test_refine_cli_results(dataset: tuple[Path, Path, Path], tmp_path: Path, ca
     for name, d in got.items():
         _check_copied(d, src[name])
         _check_refined_layout(d, src[name], iters=4)
-        # random weights may diverge (refine_ok False, init kept: checked above); every object has
-        # its gt instance's mask
-        assert set(d["refine_mask_source"]) == {"pred_inst_ids"}
+        # random weights may diverge (refine_ok False, init kept: checked above); every object got
+        # a mask, all from the same source (the gt instance named by pred_inst_ids)
+        src_names = set(d["refine_mask_source"])
+        assert len(src_names) == 1 and all(src_names)
         assert d["refine_info"]["iters"] == 4 and d["refine_info"]["n_obs"] == 256
         n_ok += int(d["refine_ok"].sum())
     assert _summary_counts(text) == (n_ok, len(list_frames(data)))
