@@ -1,4 +1,4 @@
-"""Depth loading / back-projection and observed-point sampling (spec §2)."""
+"""Depth loading / back-projection and observed-point sampling (DESIGN.md §2)."""
 
 from __future__ import annotations
 

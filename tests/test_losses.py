@@ -1,4 +1,4 @@
-"""The training losses of spec §4."""
+"""The training losses of DESIGN.md §4."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from catre.model.reference import UNUSED_REFERENCE_PREFIXES
 
 
 def _reference_keys() -> dict[str, tuple[int, ...]]:
-    """The reference checkpoint's keys and shapes, written out from the spec (§3)."""
+    """The reference checkpoint's keys and shapes, written out from DESIGN.md §3."""
     keys: dict[str, tuple[int, ...]] = {}
 
     def conv(name: str, cin: int, cout: int) -> None:

@@ -1,4 +1,4 @@
-"""Shape priors: mean-shape files, normalisation, box / axis / FPS priors, resolution (spec §3, §8)."""
+"""Shape priors: mean-shape files, normalisation, box / axis / FPS priors, resolution (DESIGN.md §3, §8)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-# The paper's setting (spec §5): REAL275 training split, one model for all six categories,
+# The paper's setting (DESIGN.md §5): REAL275 training split, one model for all six categories,
 # N_o = N_p = 1024, batch 16, 120 epochs, Ranger lr 1e-4, warm-up + flat + cosine.
 # Point data.train.root at NOCS/Real/train (with SPD's *_label.pkl files) and
 # data.mean_shape_path at obj_models/cr_normed_mean_model_points_spd.pkl.

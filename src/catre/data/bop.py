@@ -1,4 +1,4 @@
-"""BOP scenes (LM, YCB-V, ...) read as users have them, converted to metres (spec §8).
+"""BOP scenes (LM, YCB-V, ...) read as users have them, converted to metres (DESIGN.md §8).
 
 Files per scene: ``scene_camera.json`` (``cam_K``, ``depth_scale``: raw depth * depth_scale =
 mm), ``scene_gt.json`` (``cam_R_m2c``, ``cam_t_m2c`` in mm, ``obj_id``), ``scene_gt_info.json``

@@ -159,7 +159,7 @@ def _bop_annotations(
 # ----------------------------------------------------------------------------- init noise
 @dataclass(frozen=True)
 class InitNoise:
-    """Training init = ground truth + Gaussian noise (spec §5); one std drawn per sample.
+    """Training init = ground truth + Gaussian noise (DESIGN.md §5); one std drawn per sample.
 
     Attributes:
         rot_std_deg: rotation std choices (degrees; random axis, angle capped at ``max_rot_deg``).
@@ -199,12 +199,12 @@ class ObjectSampleDataset(Dataset):
     Args:
         frames_source: a :class:`FrameSource` (:class:`NocsFrames`, :class:`BopFrames`,
             :class:`MemoryFrames`) or a sequence of :class:`Frame`.
-        n_obs: observed points per sample (spec §2: 1024).
+        n_obs: observed points per sample (DESIGN.md §2: 1024).
         n_prior: prior points per sample (resampled to this count).
         prior: ``"mean_shape"`` (needs ``mean_shape_path``), ``"bundled"``, ``"box"`` (8 corners),
             ``"axes"`` (4 axis points), or a dict ``category -> (M, 3)`` points (box side 1).
         seed: base seed; item ``i`` of epoch ``e`` uses ``default_rng([seed, e, i])``.
-        init_noise: None (no init: ball around gt), True (spec §5 :class:`InitNoise`) or an
+        init_noise: None (no init: ball around gt), True (DESIGN.md §5 :class:`InitNoise`) or an
             :class:`InitNoise`.
         ball: apply the ball filter around the init (or gt) pose.
         mean_shape_path: mean-shape file for ``prior="mean_shape"``.
@@ -214,7 +214,7 @@ class ObjectSampleDataset(Dataset):
             many times (every failure is counted in :attr:`report` and logged; with
             ``num_workers > 0`` each worker process counts its own failures).
         depth_augment: training-time depth augmentation ``(depth (H, W) float32 metres,
-            mask (H, W) bool, rng) -> depth`` applied before back-projection (spec §5).
+            mask (H, W) bool, rng) -> depth`` applied before back-projection (DESIGN.md §5).
 
     Item keys: ``points (n_obs, 3) float32`` camera frame, ``prior (n_prior, 3) float32`` object
     frame, ``R (3, 3)``, ``t (3,)``, ``size (3,)`` float32 ground truth, ``R_init``/``t_init``/

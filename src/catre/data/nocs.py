@@ -1,4 +1,4 @@
-"""REAL275 / CAMERA25 ("NOCS") frames as users have them on disk (spec §8).
+"""REAL275 / CAMERA25 ("NOCS") frames as users have them on disk (DESIGN.md §8).
 
 Layout: ``ROOT/<scene>/XXXX_{color.png, depth.png, mask.png, coord.png, meta.txt}`` plus SPD's
 ``XXXX_label.pkl`` (the poses). Only parsing lives here; depth decoding is

@@ -8,7 +8,7 @@ camera orbits the objects smoothly (steady azimuth rate, slowly varying elevatio
 ``fps`` frames per second, constant lighting), and with ``moving_objects=True`` the objects also
 slide and turn slowly on the table; frames are written as consecutive ``scene_k/XXXX``.
 
-Layout written under ``OUT`` (spec §8):
+Layout written under ``OUT`` (DESIGN.md §8):
 
 - ``scene_{k}/{XXXX}_color.png`` 8-bit RGB, ``_depth.png`` uint16 mm (noisy, 0 = missing),
   ``_mask.png`` uint8 instance id (255 = background), ``_coord.png`` NOCS map as NOCS stores

@@ -1,4 +1,4 @@
-"""The category-level NOCS protocol (spec §7) with the corrected 3D IoU.
+"""The category-level NOCS protocol (DESIGN.md §7) with the corrected 3D IoU.
 
 Agrees with the public reference evaluation that CATRE reports with (THU-DA-6D-Pose-Group/CATRE
 ``core/catre/engine/test_utils.py:compute_independent_mAP``, itself SPD's ``compute_mAP`` /

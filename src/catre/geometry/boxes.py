@@ -55,7 +55,7 @@ def box_axes(size: Array, length: float = 0.5) -> Array:
     ``size: (..., 3)`` -> ``(..., 4, 3)``. With the default ``length=0.5`` the axis end
     points are the centres of the box's +x, +y, +z faces (same ``size / 2`` convention as
     :func:`box_corners`), i.e. on the side-1 box of the other shape priors when
-    ``size = 1``; ``length=1`` gives "unit axes scaled by size" (spec §3) literally.
+    ``size = 1``; ``length=1`` gives "unit axes scaled by size" (DESIGN.md §3) literally.
     """
     size = as_backend_array(size, "size", torch_target(size))
     check_trailing_shape(size, "size", (3,))

@@ -367,7 +367,7 @@ def perturb_rotation(
 
     ``R: (..., 3, 3)``; ``angle_std`` (radians) scalar or ``(...)`` broadcastable to the
     batch. ``mode="axis"``: axis uniform on the sphere, angle ~ N(0, angle_std) clipped
-    to ``[-max_angle, max_angle]`` (spec §5 training init noise). ``mode="euler"``: three
+    to ``[-max_angle, max_angle]`` (DESIGN.md §5 training init noise). ``mode="euler"``: three
     extrinsic xyz Euler angles, each ~ N(0, angle_std) and clipped to ``max_angle``
     (the gdrnpp/CATRE ``aug_poses_normal`` style). Returns ``(..., 3, 3)``.
     """

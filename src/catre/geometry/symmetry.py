@@ -1,7 +1,7 @@
 """NOCS categories and their symmetry about the object y axis.
 
 bottle, bowl and can are symmetric about their object y axis; a mug is too when its
-handle is not visible; camera and laptop are not (spec §4, §7). Numpy functions have
+handle is not visible; camera and laptop are not (DESIGN.md §4, §7). Numpy functions have
 ``*_torch`` twins for the losses.
 """
 
@@ -67,7 +67,7 @@ def is_symmetric(category: str | int, handle_visible: bool | int = True) -> bool
 
 def y_symmetry_rotations(n: int = 20) -> np.ndarray:
     """The ``n`` rotations about the y axis by ``2*pi*i/n``, ``i = 0..n-1``: ``(n, 3, 3)``
-    (the symmetric-IoU protocol of spec §7 uses ``n = 20``)."""
+    (the symmetric-IoU protocol of DESIGN.md §7 uses ``n = 20``)."""
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     return rotation_about_axis("y", 2.0 * np.pi * np.arange(int(n)) / int(n))
@@ -118,7 +118,7 @@ def symmetric_angle(R1: np.ndarray, R2: np.ndarray) -> np.ndarray:
     """Angle (radians, ``[0, pi]``) between the y axes (second columns) of ``R1`` and ``R2``.
 
     ``R1, R2: (..., 3, 3)`` (broadcast) -> ``(...)``. The rotation error of y-symmetric
-    objects (spec §7). Uses ``atan2(|y1 x y2|, y1 . y2)`` (accurate near 0 and pi, no
+    objects (DESIGN.md §7). Uses ``atan2(|y1 x y2|, y1 . y2)`` (accurate near 0 and pi, no
     normalisation needed).
     """
     R1 = as_float_array(R1, "R1")

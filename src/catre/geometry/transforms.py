@@ -178,7 +178,7 @@ def pose_from_srt(RT: Array, scales: Array) -> tuple[Array, Array, Array]:
     ``RT: (..., 4, 4)`` or ``(..., 3, 4)`` with rotation block ``scale * R``;
     ``scales: (..., 3)`` normalised extents -> ``(R: (..., 3, 3), t: (..., 3),
     size: (..., 3))`` with ``scale = cbrt(det(RT[:3, :3]))``, ``R = RT[:3, :3] / scale``,
-    ``size = scales * scale`` (spec §8). Raises ValueError if ``det <= 0``.
+    ``size = scales * scale`` (DESIGN.md §8). Raises ValueError if ``det <= 0``.
     """
     ref = torch_target(RT, scales)
     RT, scales = as_backend_array(RT, "RT", ref), as_backend_array(scales, "scales", ref)

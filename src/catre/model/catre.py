@@ -1,4 +1,4 @@
-"""The CATRE network: one refinement iteration and the iterative loop (spec §1-§3)."""
+"""The CATRE network: one refinement iteration and the iterative loop (DESIGN.md §1-§3)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ class Deltas(NamedTuple):
 def focalize(
     obs: torch.Tensor, prior: torch.Tensor, pose: Pose, centre: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Put both clouds in the frame of the current estimate (spec §2).
+    """Put both clouds in the frame of the current estimate (DESIGN.md §2).
 
     ``obs: (B, N_o, 3)`` camera-frame points, ``prior: (B, N_p, 3)`` normalised prior.
     Returns ``O_hat = O - t`` and ``P_hat = R (s * p)``; with ``centre=False`` (the

@@ -75,7 +75,7 @@ class CatreConfig:
 
 _PAPER = CatreConfig()
 
-#: Named configurations: the paper's model and the network ablations of its Table (spec §3).
+#: Named configurations: the paper's model and the network ablations it reports (DESIGN.md §3).
 #: Prior-type ablations (box corners, axis points) are data choices with a matching ``n_prior``.
 MODEL_CONFIGS: dict[str, CatreConfig] = {
     "catre": _PAPER,

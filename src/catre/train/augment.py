@@ -1,4 +1,4 @@
-"""Training augmentations (spec §5): depth corruption before back-projection, and FS-Net style
+"""Training augmentations (DESIGN.md §5): depth corruption before back-projection, and FS-Net style
 pose augmentation (per-axis stretch, small rotation and shift) on batched samples."""
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ class DataSection:
 
 @dataclass
 class NoiseSection:
-    """Training init = ground truth + noise (spec §5): one std drawn per sample from each table."""
+    """Training init = ground truth + noise (DESIGN.md §5): one std drawn per sample from each table."""
 
     rot_std_deg: list[float] = field(default_factory=lambda: [10.0, 5.0, 2.5, 1.25])
     trans_std: list[float] = field(default_factory=lambda: [0.02, 0.01, 0.005])
@@ -67,7 +67,7 @@ class NoiseSection:
 
 @dataclass
 class AugmentSection:
-    """Depth and pose augmentation (spec §5)."""
+    """Depth and pose augmentation (DESIGN.md §5)."""
 
     depth: bool = True
     zero_fill_std: float = 0.1

@@ -1,4 +1,4 @@
-"""The CATRE training losses (spec §4): ``L = L_pm + L_R + L_t + L_s``, symmetry-aware.
+"""The CATRE training losses (DESIGN.md §4): ``L = L_pm + L_R + L_t + L_s``, symmetry-aware.
 
 Reductions follow the reference: every term is a mean; the rotation terms are means over the
 non-symmetric and the symmetric objects of the batch respectively.

@@ -1,4 +1,4 @@
-"""The reference learning-rate schedule and the iteration warm-up (spec §5)."""
+"""The reference learning-rate schedule and the iteration warm-up (DESIGN.md §5)."""
 
 from __future__ import annotations
 

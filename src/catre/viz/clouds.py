@@ -1,6 +1,6 @@
 """Point-cloud overlays: the focalized prior against the focalized observation, per iteration.
 
-This is what the network sees (spec §2): ``O_hat = O - t_k`` and ``P_hat = R_k (s_k * p)`` for the
+This is what the network sees (DESIGN.md §2): ``O_hat = O - t_k`` and ``P_hat = R_k (s_k * p)`` for the
 estimate ``k`` (k = 0 is the initial pose). When the estimate is right the two clouds overlap.
 The focalization is :func:`catre.model.catre.focalize` itself, so the picture cannot drift from
 the model. matplotlib (the ``viz`` extra) is imported only here, with the Agg backend.
