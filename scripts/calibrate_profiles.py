@@ -1,4 +1,4 @@
-"""Fit the detector-like init profiles of ``catre.eval.perturb`` to published REAL275 rows.
+"""Fit the detector-like init profiles of ``catre.data.perturb`` to published REAL275 rows.
 
 Usage (the sets used for the shipped parameters)::
 
@@ -19,7 +19,7 @@ the metrics barely see (miss rate, ray factor, score noise, masks, handle flips)
 ``error_spread`` too unless ``--fit-spread`` (used for NOCS, whose 5°2cm needs rotation and
 translation accuracy to go together more than a two-part mixture gives).
 Only the labels are read (no images), and evaluation is cheap, so a fit takes a few minutes.
-Paste the printed ``NoiseProfile(...)`` into ``PROFILES`` in ``src/catre/eval/perturb.py``.
+Paste the printed ``NoiseProfile(...)`` into ``PROFILES`` in ``src/catre/data/perturb.py``.
 """
 
 from __future__ import annotations
@@ -34,12 +34,12 @@ import numpy as np
 from scipy.optimize import minimize
 
 from catre.data import nocs
+from catre.data.perturb import PROFILES, NoiseProfile, perturb_objects
 from catre.data.results import ImageResult, result_to_dict
 from catre.eval.nocs import evaluate_nocs
-from catre.eval.perturb import PROFILES, NoiseProfile, perturb_objects
 
-# (value, weight): spec §6 rows (weight 1 on the numbers the profile must hit within 3 points,
-# 0.3 on the rest of the row). DualPoseNet's 5° and 2cm are not published in the spec: chosen
+# (value, weight): DESIGN.md §6 rows (weight 1 on the numbers the profile must hit within 3 points,
+# 0.3 on the rest of the row). DualPoseNet's 5° and 2cm are not published in the paper: chosen
 # plausible values (5° a little above its 5°5cm as for SPD; 2cm from its 2cm / 5cm ratio, which
 # its 10°2cm 50.0 / 10°5cm 66.8 put near 0.75, Lin et al. ICCV 2021 Table 1; those two are soft
 # targets too).

@@ -3,11 +3,13 @@
 
     python scripts/model_card_eval.py [--out runs/model_card] [--ckpt PT | --official PTH]
 
-Steps (all plain catre commands): a held-out synthetic test set (procedural instances never seen
-in training: seed 777, no real-instance models), initial poses from the SPD error profile,
-"no refinement" and Open3D ICP baselines, CATRE with the shipped (or given) weights, then the
-NOCS protocol on every result set and on every CATRE iteration. Writes OUT/model_card.md and
-OUT/model_card.json.
+Steps (the library calls behind ``catre synth``, ``catre perturb``, ``catre refine --method``):
+a held-out synthetic test set (procedural instances never seen in training: seed 777, no
+real-instance models), initial poses from the SPD error profile (poses, sizes and detection
+masks), then "no refinement", Open3D ICP (point-to-point, and with a uniform scale) and CATRE with
+the shipped (or given) weights, all through :func:`catre.pipeline.refine_dataset` on identical
+inputs (the same masks, the same sampled points, the same seeds), then the NOCS protocol on every
+result set and on every CATRE iteration. Writes OUT/model_card.md and OUT/model_card.json.
 """
 
 from __future__ import annotations
@@ -17,21 +19,16 @@ import json
 import time
 from pathlib import Path
 
-from catre.cli.main import main as catre
-from catre.data.results import read_raw_results as load_raw_results
+from catre.data.perturb import perturb_dataset
+from catre.data.results import read_raw_results
+from catre.data.synth import generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
+from catre.model import load_checkpoint, load_official, load_pretrained
+from catre.pipeline import make_refiner, refine_dataset
 
 KEYS = ("iou_25", "iou_50", "iou_75", "5deg_2cm", "5deg_5cm", "10deg_2cm", "10deg_5cm", "5deg", "2cm")
 HEAD = ("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm", "5°", "2cm")
-
-
-def _run(*args: str) -> float:
-    tic = time.perf_counter()
-    rc = catre(list(args))
-    if rc:
-        raise SystemExit(f"catre {' '.join(args)} failed with exit code {rc}")
-    return time.perf_counter() - tic
 
 
 def main() -> None:
@@ -42,52 +39,58 @@ def main() -> None:
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--ckpt")
     src.add_argument("--official")
-    ap.add_argument("--no-icp", action="store_true", help="skip the ICP baseline (no Open3D)")
+    ap.add_argument("--no-icp", action="store_true", help="skip the ICP baselines (no Open3D)")
     ap.add_argument(
-        "--refine-only", action="store_true", help="reuse OUT's init and baselines, run CATRE only"
+        "--refine-only", action="store_true", help="reuse OUT's data, init and baselines, run CATRE only"
     )
     args = ap.parse_args()
     out = Path(args.out)
-    model = ["--ckpt", args.ckpt] if args.ckpt else (["--official", args.official] if args.official else [])
+    model = (
+        load_checkpoint(args.ckpt)[0]
+        if args.ckpt
+        else load_official(args.official)
+        if args.official
+        else load_pretrained()
+    )
     data, init = out / "heldout", out / "init_spd"
-    timings = {}
+    timings: dict[str, float] = {}
+    tic = time.perf_counter()
     if not (data / "intrinsics.json").is_file():
-        timings["synth_s"] = _run("synth", "--out", str(data), "--scenes", str(args.scenes), "--seed",
-                                  str(args.seed), "--workers", "2")  # fmt: skip
-    rows = {"init (SPD profile)": out / "none"}
+        generate_dataset(data, args.scenes, seed=args.seed, workers=2)
+        timings["synth_s"] = time.perf_counter() - tic
+    rows = {"init (SPD profile)": ("none", {}, out / "none")}
     if not args.no_icp:
-        rows["ICP (point-to-point)"] = out / "icp"
+        rows["ICP point-to-point"] = ("icp", {"icp_method": "point"}, out / "icp")
+        rows["ICP point-to-point + scale"] = ("icp", {"icp_method": "point-scale"}, out / "icp_scale")
     if args.refine_only:
-        missing = [str(p) for p in (init, *rows.values()) if not p.is_dir()]
+        missing = [str(p) for p in (init, *(r[2] for r in rows.values())) if not p.is_dir()]
         if missing:
             raise SystemExit(f"--refine-only: run once without it first ({', '.join(missing)} missing)")
     else:
-        _run("perturb", "--data", str(data), "--profile", "spd", "--seed", "0", "--out", str(init),
-             "--overwrite")  # fmt: skip
-        _run("baseline", "none", "--init", str(init), "--out", str(out / "none"))
-        if not args.no_icp:
-            timings["icp_s"] = _run(
-                "baseline", "icp", "--data", str(data), "--init", str(init), "--out", str(out / "icp")
-            )
-    timings["refine_s"] = _run(
-        "refine", "--data", str(data), "--init", str(init), "--out", str(out / "catre"), *model
-    )
+        perturb_dataset(data, "spd", init, seed=0, overwrite=True)
+        for name, (method, opts, path) in rows.items():
+            tic = time.perf_counter()
+            refine_dataset(data, init, path, make_refiner(method, model, **opts))  # type: ignore[arg-type]
+            timings[f"{name}_s"] = time.perf_counter() - tic
+    tic = time.perf_counter()
+    rep = refine_dataset(data, init, out / "catre", make_refiner("catre", model))
+    timings["catre_s"] = time.perf_counter() - tic
+    timings["catre_objects_per_s"] = rep.objects_per_s
 
     table: dict[str, dict] = {}
-    for name, path in rows.items():
-        table[name] = evaluate_nocs(load_raw_results(path)).summary()
-    for k, rep in enumerate(evaluate_iterations(load_raw_results(out / "catre"))):
+    for name, (_, _, path) in rows.items():
+        table[name] = evaluate_nocs(read_raw_results(path)).summary()
+    for k, r in enumerate(evaluate_iterations(read_raw_results(out / "catre"))):
         if k:
-            table[f"CATRE iteration {k}"] = rep.summary()
+            table[f"CATRE iteration {k}"] = r.summary()
     lines = ["| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]
     for name, summ in table.items():
         lines.append(f"| {name} | " + " | ".join(f"{summ[k]:.1f}" for k in KEYS) + " |")
     md = "\n".join(lines)
     print(md)
     (out / "model_card.md").write_text(md + "\n")
-    (out / "model_card.json").write_text(
-        json.dumps({"table": table, "timings": timings}, indent=1, default=float)
-    )
+    summary = {"table": table, "timings": timings}
+    (out / "model_card.json").write_text(json.dumps(summary, indent=1, default=float))
 
 
 if __name__ == "__main__":

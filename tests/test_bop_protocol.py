@@ -114,9 +114,8 @@ def test_eval_bop_cli_targets(bop: tuple[Path, Path], tmp_path: Path) -> None:
 
 def test_eval_bop_symmetries_match_the_raw_models_info(tmp_path):
     """`catre eval bop` takes the symmetries from the validated info: same transforms as the file's."""
-    from catre.cli.eval_bop import _symmetries_mm
     from catre.data.bop import load_models_info
-    from catre.eval.bop import symmetry_transformations
+    from catre.eval.bop import symmetry_transformations, symmetry_transforms
 
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])
     flip[:3, 3] = [2.0, 0.0, -3.0]  # mm
@@ -126,4 +125,5 @@ def test_eval_bop_symmetries_match_the_raw_models_info(tmp_path):
     path = tmp_path / "models_info.json"
     path.write_text(json.dumps({"1": entry}))
     info = load_models_info(path)[1]
-    np.testing.assert_allclose(_symmetries_mm(info), symmetry_transformations(entry), atol=1e-9)
+    mm = symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous, unit_scale=1000.0)
+    np.testing.assert_allclose(mm, symmetry_transformations(entry), atol=1e-9)

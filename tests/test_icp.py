@@ -1,4 +1,4 @@
-"""catre.eval.icp / ``catre baseline``: the ICP and no-refinement baselines."""
+"""catre.baselines / ``catre baseline``: the ICP and no-refinement baselines."""
 
 from __future__ import annotations
 
@@ -9,14 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _refine_helpers import identity_model
+from catre.baselines import IcpRefiner, NoRefiner, icp_refine, require_open3d
 from catre.cli.main import main
 from catre.data.nocs import load_pickle
+from catre.data.perturb import perturb_dataset
 from catre.data.priors import bundled_prior
 from catre.data.results import read_init_json, read_results_dir
 from catre.data.synth import SynthConfig, generate_dataset
-from catre.eval.icp import icp_refine, require_open3d, run_baseline
-from catre.eval.perturb import perturb_dataset
 from catre.geometry.rotations import axis_angle_to_matrix, geodesic_angle, random_rotation
+from catre.model import build_model
+from catre.pipeline import make_refiner, refine_dataset, refine_inits
 
 
 @pytest.fixture(scope="module")
@@ -102,18 +105,21 @@ def test_baseline_none_reproduces_the_init(data: Path, tmp_path: Path) -> None:
         p.name for p in out.iterdir()
     )
     for da, db in zip(a, b, strict=True):
-        assert list(da) == list(db)
+        added = ("refine_", "pred_RTs_iter", "pred_scales_iter")
+        assert list(da) == [k for k in db if not k.startswith(added)]
         for k in da:
             if isinstance(da[k], np.ndarray):
                 np.testing.assert_array_equal(da[k], db[k])
                 assert da[k].dtype == db[k].dtype
             else:
                 assert da[k] == db[k]
+        assert db["refine_info"]["method"] == "none"
 
     js = tmp_path / "init.json"
     perturb_dataset(data, "spd", js, seed=0, fmt="json", progress=False)
     out_js = tmp_path / "none_js"
-    run_baseline("none", js, out_js, data=data, progress=False)
+    rep = refine_dataset(data, js, out_js, NoRefiner(), progress=False)
+    assert rep.done == 2 and rep.method == "none"
     inits = read_init_json(js)
     for r in read_results_dir(out_js):
         objs = inits[r.frame_id]
@@ -131,37 +137,44 @@ def test_baseline_icp_on_synthetic_frames(data: Path, tmp_path: Path) -> None:
     init = tmp_path / "init.json"
     perturb_dataset(data, "gt-noise", init, seed=0, fmt="json", progress=False)
     out = tmp_path / "icp"
-    rep = run_baseline("point", init, out, data=data, progress=False)
-    assert rep.frames == 2 and rep.refined + len(rep.failed) == rep.objects
-    assert rep.refined > 0
+    rep = refine_dataset(data, init, out, IcpRefiner("point", n_obs=256), progress=False)
+    assert rep.done == 2 and rep.n_obj > 0 and rep.n_failed == 0
     res = read_results_dir(out)
     inits = read_init_json(init)
     moved = 0
     for r in res:
         assert len(r.pred) == len(inits[r.frame_id])
         moved += sum(not np.allclose(p.t, o.t) for p, o in zip(r.pred, inits[r.frame_id], strict=True))
-    assert moved == rep.refined
+    assert moved == rep.n_obj
     # results-format init, via the CLI, every method
     init_dir = tmp_path / "init_dir"
     perturb_dataset(data, "gt-noise", init_dir, seed=0, progress=False)
     for method in ("point-scale", "plane"):
         args = ["baseline", "icp", "--data", str(data), "--init", str(init_dir), "--method", method]
         assert main([*args, "--out", str(tmp_path / method), "--no-progress"]) == 0
-        assert len(read_results_dir(tmp_path / method)) == 2
+        got = read_results_dir(tmp_path / method)
+        assert len(got) == 2
+        assert all(load_pickle(f)["refine_info"]["method"] == f"icp-{method}"
+                   for f in (tmp_path / method).glob("results_*.pkl"))  # fmt: skip
 
 
-def test_masks_found_without_instance_ids(data: Path, tmp_path: Path) -> None:
+def test_icp_and_catre_see_identical_inputs(data: Path, tmp_path: Path) -> None:
+    """The baseline gets CATRE's masks, sampled points and seeds, object by object."""
+    pytest.importorskip("open3d")
     from catre.data import nocs
-    from catre.eval.icp import _masks_for, read_inits
+    from catre.data.inits import read_inits
 
     init = tmp_path / "init"
-    perturb_dataset(data, "gt-noise", init, seed=0, progress=False)
-    _, frames = read_inits(init)
-    for fr in frames:
-        frame = nocs.read_frame(data, fr.frame_id)
-        with_ids = _masks_for(fr, frame)
-        fr.pred_inst_ids = None  # e.g. SPD's own results files: matched by class and 2D box
-        by_box = _masks_for(fr, frame)
-        for a, b in zip(with_ids, by_box, strict=True):
-            assert a is not None and b is not None
-            np.testing.assert_array_equal(a, b)
+    perturb_dataset(data, "spd", init, seed=0, progress=False)
+    catre_ref = make_refiner("catre", identity_model("catre_256"), seed=3)  # never diverges
+    icp_ref = make_refiner("icp", build_model("catre_256"), seed=3)
+    assert icp_ref.n_obs == catre_ref.n_obs == 256
+    for f in read_inits(init):
+        frame = nocs.read_frame(data, f.frame_id)
+        a = refine_inits(catre_ref, f, frame, iters=1)
+        b = refine_inits(icp_ref, f, frame)
+        assert a.mask_source == b.mask_source and all(a.mask_source)
+        assert a.result is not None and b.result is not None
+        np.testing.assert_array_equal(a.result.points, b.result.points)
+        np.testing.assert_array_equal(a.n_valid, b.n_valid)
+        assert (a.result.points != 0).any()

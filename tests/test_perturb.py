@@ -1,4 +1,4 @@
-"""catre.eval.perturb / ``catre perturb``: init poses from ground truth."""
+"""catre.data.perturb / ``catre perturb``: init poses from ground truth."""
 
 from __future__ import annotations
 
@@ -11,10 +11,7 @@ import pytest
 
 from catre.cli.main import main
 from catre.data import nocs
-from catre.data.results import read_init_json, read_results_dir
-from catre.data.synth import SynthConfig, generate_dataset
-from catre.data.types import ObjectAnnotation
-from catre.eval.perturb import (
+from catre.data.perturb import (
     PROFILES,
     NoiseProfile,
     perturb_dataset,
@@ -22,6 +19,9 @@ from catre.eval.perturb import (
     perturb_objects,
     profile_by_name,
 )
+from catre.data.results import read_init_json, read_results_dir
+from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.types import ObjectAnnotation
 from catre.geometry.rotations import geodesic_angle, random_rotation
 
 

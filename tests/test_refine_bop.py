@@ -11,7 +11,6 @@ import pytest
 from _bop_helpers import IMAGES, SCENE_ID, gt_estimates, make_bop_dataset
 from _refine_helpers import identity_model
 from catre.cli.main import main
-from catre.cli.refine_bop import match_to_gt, parse_categories
 from catre.data.bop import (
     bop_instance_prior,
     box_to_model_translation,
@@ -22,8 +21,10 @@ from catre.data.bop import (
     read_bop_scene,
 )
 from catre.data.bop_results import BopEstimate, read_bop_results, write_bop_results
+from catre.data.inits import InitObject, assign_gt
 from catre.geometry.rotations import perturb_rotation, random_rotation
 from catre.model.checkpoint import save_checkpoint
+from catre.pipeline import parse_categories
 
 SMALL = ["--random-weights", "--config", "catre_256", "--no-progress"]
 
@@ -69,7 +70,10 @@ def test_frame_objects_sit_at_the_converted_box_centre(bop: tuple[Path, Path, Pa
         np.testing.assert_allclose(o.t, model_to_box_translation(R, t / 1000, infos[oid].center))
     # two instances of obj 1: each init takes the mask of the nearest one
     t_a, t_b = frame.objects[0].t, frame.objects[1].t
-    assert match_to_gt([1, 1, 2, 3], np.stack([t_b + 0.01, t_a, t_a, t_a]), frame.objects) == [1, 0, 2, None]
+    inits = [InitObject(f"obj_{o:06d}", o, np.eye(3), t, np.ones(3)) for o, t in
+             zip([1, 1, 2, 3], [t_b + 0.01, t_a, t_a, t_a], strict=True)]  # fmt: skip
+    ids, how, _ = assign_gt(inits, frame.objects)
+    assert ids == [1, 0, 2, None] and how == ["nearest", "nearest", "nearest", None]
 
 
 def test_instance_prior_in_unit_box(bop: tuple[Path, Path, Path]) -> None:
@@ -98,10 +102,10 @@ def test_refine_bop_cli_writes_results(bop: tuple[Path, Path, Path], tmp_path: P
     info = json.loads((out / "refine_info.json").read_text())
     assert info["prior"] == "instance" and info["counts"]["init_rows"] == len(init)
     last = info["objects"][-1]
-    assert not last["ok"] and "no visible gt mask of obj_id 1" in last["error"]
+    assert not last["ok"] and "no visible gt instance of class id 1" in last["error"]
     np.testing.assert_array_equal(got[-1].R, init[-1].R)  # not refined: the init, exactly
     np.testing.assert_array_equal(got[-1].t, init[-1].t)
-    assert info["counts"]["not_refined_reasons"]["no mask"] == 1
+    assert info["counts"]["not_refined_reasons"]["no_mask"] == 1
     assert [o["gt_index"] for o in info["objects"][2:5]] == [0, 1, 2]  # image 1: both obj-1 instances
 
 

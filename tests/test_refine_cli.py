@@ -323,7 +323,7 @@ def test_refine_cli_json_init(dataset: tuple[Path, Path, Path], tmp_path: Path) 
             np.testing.assert_allclose(g.R, o.R, atol=1e-6)
             np.testing.assert_allclose(g.t, o.t, atol=1e-6)
             np.testing.assert_allclose(g.size, o.size, rtol=1e-6)
-        assert set(r.extra["refine_mask_source"]) == {"segmentation"}
+        assert set(r.extra["refine_mask_source"]) == {"own"}  # the JSON's segmentation
         # iteration 0 is the JSON's init pose; the JSON's score and class are kept
         d = _raw(out)[r.source.name]
         init0 = result_from_dict(
@@ -338,12 +338,13 @@ def test_refine_cli_json_init(dataset: tuple[Path, Path, Path], tmp_path: Path) 
 
 
 def test_run_summary_lists_20_broken_inputs_and_counts_the_rest(capsys) -> None:
-    from catre.cli.common import RunSummary, print_run_summary
+    from catre.cli.common import print_refine_report
+    from catre.pipeline import RefineReport
 
     broken = {f"scene_1/{i:04d}": "zero depth" for i in range(25)}
-    run = RunSummary("frame", "data/test", n_obj=30, done=10, t_refine=2.0, wall=4.0, broken=broken,
-                     n_without_init=3)  # fmt: skip
-    print_run_summary(run, iters=4, device="cpu", precision="fp32")
+    run = RefineReport("catre", "frame", Path("out"), Path("data/test"), n_obj=30, done=10, t_refine=2.0,
+                       wall=4.0, broken=broken, n_without_init=3, iters=4)  # fmt: skip
+    print_refine_report(run)
     out = capsys.readouterr().out
     assert "skipped 25 broken frame(s):" in out
     assert out.count(": zero depth") == 20 and "... and 5 more" in out

@@ -14,6 +14,7 @@ import pytest
 import catre
 from _refine_helpers import identity_model
 from catre.cli.main import main
+from catre.data.inits import match_nearest, read_inits
 from catre.data.nocs import list_frames, read_frame
 from catre.data.results import (
     ImageResult,
@@ -23,10 +24,10 @@ from catre.data.results import (
     write_results_pkl,
 )
 from catre.data.synth import SynthConfig, generate_dataset
-from catre.eval.tracking import match_nearest, pair_tracking_results
+from catre.eval.tracking import pair_tracking_results
 from catre.geometry.rotations import geodesic_angle
 from catre.model.checkpoint import save_checkpoint
-from catre.track import CAPTRA_JITTER, Tracker, jitter_pose, read_track_inits
+from catre.track import CAPTRA_JITTER, Tracker, jitter_pose
 
 N_FRAMES = 4
 
@@ -256,7 +257,7 @@ def test_track_init_malformed_file(sequence: Path, tmp_path: Path, capsys, name:
     bad = tmp_path / name
     bad.write_bytes(content)
     with pytest.raises(ValueError, match=str(bad)):
-        read_track_inits(bad)
+        read_inits(bad)
     args = [
         "track",
         "--data",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import abc
 import copy
 import os
 from collections.abc import Sequence
@@ -11,11 +12,10 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .checks import as_finite_array as _to_numpy
-from .checks import check_pose as _check_pose
+from .checks import as_finite_array, check_pose
 from .data.camera import Intrinsics
-from .data.observation import observe_frame, sample_points
-from .data.priors import resolve_prior
+from .data.observation import FailReason, observe_frame, sample_points
+from .data.priors import bundled_prior, resolve_prior
 from .model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from .model.checkpoint import load_checkpoint, load_official
 from .model.config import CatreConfig, get_config
@@ -62,6 +62,7 @@ class FrameRefineResult:
         n_valid: (B,) observed points available to each object before resampling (0 when failed).
         init: ``(R, t, s)`` the initial poses, ``(B, 3, 3), (B, 3), (B, 3)``.
         points: (B, N_o, 3) the sampled observed clouds (zeros where the observation failed).
+        reasons: B entries, None for refined objects, else the :class:`FailReason` code.
     """
 
     R: np.ndarray
@@ -73,6 +74,7 @@ class FrameRefineResult:
     n_valid: np.ndarray
     init: tuple[np.ndarray, np.ndarray, np.ndarray]
     points: np.ndarray
+    reasons: list[FailReason | None] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.R)
@@ -83,14 +85,15 @@ class FrameRefineResult:
         return int((~self.ok).sum())
 
 
-def _prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> np.ndarray:
-    """Points as ``(B, n_obs, 3)``: used as given when N == n_obs, else resampled (seeded)."""
+def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> np.ndarray:
+    """Points as ``(B, n_obs, 3)``: used as given when N == n_obs, else resampled (each cloud
+    with a fresh generator of ``seed``)."""
     if isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]):
-        clouds = [_to_numpy(p, f"points[{i}]") for i, p in enumerate(points)]
+        clouds = [as_finite_array(p, f"points[{i}]") for i, p in enumerate(points)]
         if single and len(clouds) != 1:
             clouds = [np.asarray(np.stack(clouds))]  # a nested list that is one (N, 3) cloud
     else:
-        arr = _to_numpy(points, "points")
+        arr = as_finite_array(points, "points")
         if arr.ndim == 2:
             arr = arr[None]
         if arr.ndim != 3:
@@ -98,18 +101,195 @@ def _prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) ->
         clouds = list(arr)
     if len(clouds) != B:
         raise ValueError(f"points holds {len(clouds)} cloud(s) but R holds {B} pose(s)")
-    rng = np.random.default_rng(seed)
     out = np.empty((B, n_obs, 3), dtype=np.float32)
     for i, c in enumerate(clouds):
         if c.ndim != 2 or c.shape[-1] != 3:
             raise ValueError(f"points[{i}] must have shape (N, 3), got {c.shape}")
         if len(c) < MIN_POINTS:
             raise ValueError(f"points[{i}] has {len(c)} point(s); at least {MIN_POINTS} are needed")
-        out[i] = c if len(c) == n_obs else sample_points(c, n_obs, rng)
+        # each cloud from its own generator: a pose must not depend on its batch-mates
+        out[i] = c if len(c) == n_obs else sample_points(c, n_obs, np.random.default_rng(seed))
     return out
 
 
-class Refiner:
+class FrameRefiner(abc.ABC):
+    """A pose refiner behind the one interface the pipelines call: CATRE (:class:`Refiner`) and
+    the baselines (:mod:`catre.baselines`: ICP, no refinement).
+
+    A subclass implements :meth:`refine` on sampled clouds; :meth:`refine_frame` (observations from
+    depth + masks, failed objects kept at their init and reported) is shared, so every method sees
+    the same observed points for the same seed.
+
+    Attributes:
+        name: the method's name in reports (``"catre"``, ``"icp-point"``, ...).
+        n_obs: observed points per object (N_o).
+        n_prior: prior points per object, or None to use the prior as given (bundled: 1024).
+        iters: default iterations.
+        seed: seed of the point sampling.
+    """
+
+    name: str = "refiner"
+    n_obs: int
+    n_prior: int | None
+    iters: int
+    seed: int
+
+    @abc.abstractmethod
+    def refine(
+        self,
+        points: ArrayLike,
+        prior: ArrayLike | str | Sequence[str],
+        R: ArrayLike,
+        t: ArrayLike,
+        s: ArrayLike,
+        iters: int | None = None,
+    ) -> RefineResult:
+        """Refine one object ``(N, 3)`` or a batch ``(B, N, 3)`` (see :meth:`Refiner.refine`)."""
+
+    def _iters(self, iters: int | float | None) -> int:
+        if iters is None:
+            return self.iters
+        if isinstance(iters, bool) or int(iters) != iters:
+            raise ValueError(f"iters must be a whole number, got {iters!r}")
+        if int(iters) < 1:
+            raise ValueError(f"iters must be >= 1, got {iters}")
+        return int(iters)
+
+    def refine_frame(
+        self,
+        depth: np.ndarray,
+        K: np.ndarray | Intrinsics,
+        masks: np.ndarray,
+        categories: Sequence[str],
+        R: ArrayLike,
+        t: ArrayLike,
+        s: ArrayLike,
+        iters: int | None = None,
+        depth_scale: float = 1000.0,
+        instance_ids: Sequence[int] | np.ndarray | None = None,
+        prior: ArrayLike | None = None,
+        min_points: int = MIN_POINTS,
+        ball: bool = True,
+        object_seeds: Sequence[Any] | None = None,
+    ) -> FrameRefineResult:
+        """Refine every object of one RGB-D frame in one batch (observations built here).
+
+        Each object's cloud is back-projected inside its mask and ball-sampled around its initial
+        translation (:func:`catre.data.observation.observe_frame`, DESIGN.md §2), then all objects whose
+        observation succeeded are refined together.
+
+        Args:
+            depth: (H, W) uint16 depth (``depth_scale`` units per metre, NOCS mm) or float metres.
+            K: (3, 3) camera matrix or :class:`~catre.data.camera.Intrinsics`.
+            masks: (B, H, W) bool masks, or an (H, W) integer instance image with ``instance_ids``.
+            categories: B category names (the bundled priors), unless ``prior`` is given.
+            R: (B, 3, 3) initial rotations; ``t``: (B, 3) translations (m); ``s``: (B, 3) sizes (m).
+            iters: iterations (default: the model's).
+            instance_ids: (B,) value of each object in an (H, W) instance image.
+            prior: optional ``(M, 3)`` / ``(B, M, 3)`` prior points instead of the bundled ones.
+            min_points: objects with fewer observed points than this are not refined (failed).
+            ball: ball sampling on (off only for the ablation).
+            object_seeds: B seed entropies, one per object (e.g.
+                :func:`catre.data.inits.object_seed`); default: the refiner's ``seed`` for each.
+                Every object draws its points from its own generator, so its pose does not depend
+                on the other objects of the batch or on its position in it.
+
+        Raises:
+            ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
+                does not raise, it is reported in ``ok`` / ``errors``.
+        """
+        iters = self._iters(iters)
+        cats = list(categories)
+        B = len(cats)
+        if B == 0:  # a frame without objects: nothing to observe, nothing to refine
+            e3, e33 = np.zeros((0, 3), np.float32), np.zeros((0, 3, 3), np.float32)
+            hist = [(e33, e3, e3) for _ in range(iters)]
+            return FrameRefineResult(
+                e33,
+                e3,
+                e3,
+                hist,
+                np.zeros(0, bool),
+                [],
+                np.zeros(0, np.int64),
+                (e33, e3, e3),
+                np.zeros((0, self.n_obs, 3), np.float32),
+            )
+        R0, t0, s0, single = check_pose(R, t, s)
+        if single or len(R0) != B:
+            raise ValueError(f"R, t, s must hold one pose per category ({B}), got {len(R0)}")
+        if object_seeds is not None and len(object_seeds) != B:
+            raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
+        seeds = list(object_seeds) if object_seeds is not None else [self.seed] * B
+        obs = observe_frame(
+            depth,
+            K,
+            masks,
+            t0,
+            s0,
+            n_points=self.n_obs,
+            rng=[np.random.default_rng(sd) for sd in seeds],
+            ball=ball,
+            depth_scale=depth_scale,
+            instance_ids=instance_ids,
+        )
+        ok = obs.ok.copy()
+        errors = list(obs.errors)
+        reasons = list(obs.reasons)
+        for b in np.flatnonzero(ok & (obs.n_valid < min_points)):
+            ok[b] = False
+            errors[b] = f"only {int(obs.n_valid[b])} observed point(s); at least {min_points} are needed"
+            reasons[b] = FailReason.TOO_FEW_POINTS
+        pri = self._prepare_prior(prior if prior is not None else cats, B)
+
+        hist_R = np.broadcast_to(R0.astype(np.float32), (iters, B, 3, 3)).copy()
+        hist_t = np.broadcast_to(t0.astype(np.float32), (iters, B, 3)).copy()
+        hist_s = np.broadcast_to(s0.astype(np.float32), (iters, B, 3)).copy()
+        idx = np.flatnonzero(ok)
+        if len(idx):
+            out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx], iters=iters)
+            # A pose with a non-finite rotation or translation, or a size that is no longer
+            # positive, is no pose: report it and keep the init rather than hand out a wrong box.
+            bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
+            bad_s = ~np.all(np.isfinite(out.s) & (out.s > 0), axis=1)
+            bad = bad_R | bad_s | ~np.all(np.isfinite(out.t), axis=1)
+            for j in np.flatnonzero(bad):
+                ok[idx[j]] = False
+                size = [round(float(v), 4) for v in out.s[j]]
+                what = "rotation is not finite" if bad_R[j] else f"size {size} m"
+                errors[idx[j]] = f"refinement diverged: {what}"
+                reasons[idx[j]] = FailReason.DIVERGED
+            good = ~bad
+            for k, (Rk, tk, sk) in enumerate(out.history):
+                sel = idx[good]
+                hist_R[k, sel], hist_t[k, sel], hist_s[k, sel] = Rk[good], tk[good], sk[good]
+        history = [(hist_R[k], hist_t[k], hist_s[k]) for k in range(iters)]
+        n_valid = np.where(ok, obs.n_valid, 0)
+        init = (R0.astype(np.float32), t0.astype(np.float32), s0.astype(np.float32))
+        return FrameRefineResult(*history[-1], history, ok, errors, n_valid, init, obs.points, reasons)
+
+    def _prepare_prior(self, prior: Any, B: int) -> np.ndarray:
+        if isinstance(prior, torch.Tensor):
+            prior = prior.detach().cpu().numpy()
+        if isinstance(prior, (list, tuple)) and len(prior) != B and all(isinstance(p, str) for p in prior):
+            raise ValueError(f"prior lists {len(prior)} categories but there are {B} objects")
+        if self.n_prior is None and not isinstance(prior, (str, list, tuple)):
+            pri = as_finite_array(prior, "prior")
+            pri = pri[None] if pri.ndim == 2 else pri
+            if pri.ndim != 3 or pri.shape[-1] != 3:
+                raise ValueError(f"prior must have shape (M, 3) or (B, M, 3), got {pri.shape}")
+        elif self.n_prior is None:  # category names, at their full bundled resolution
+            names = [prior] if isinstance(prior, str) else list(prior)
+            pri = np.stack([bundled_prior(c) for c in names]) if names else np.zeros((0, 1, 3))
+        else:
+            pri = resolve_prior(prior, self.n_prior, seed=self.seed)
+        if len(pri) == 1 and B > 1:
+            pri = np.broadcast_to(pri, (B, *pri.shape[1:]))
+        if len(pri) != B:
+            raise ValueError(f"prior holds {len(pri)} shape(s) but there are {B} objects")
+        return np.ascontiguousarray(pri, dtype=np.float32)
+
+class Refiner(FrameRefiner):
     """Refine 9-DoF poses (R, t, size) of objects from their depth points and a shape prior.
 
     >>> ref = Refiner.from_official("model_final_wo_optim-82cf930e.pth")  # doctest: +SKIP
@@ -183,9 +363,23 @@ class Refiner:
         return cls(load_pretrained(name), **kwargs)
 
     # -- properties -----------------------------------------------------------------------------
+    name = "catre"
+
     @property
     def config(self) -> CatreConfig:
         return self.model.config
+
+    @property
+    def n_obs(self) -> int:  # type: ignore[override]
+        return self.config.n_obs
+
+    @property
+    def n_prior(self) -> int:  # type: ignore[override]
+        return self.config.n_prior
+
+    @property
+    def iters(self) -> int:  # type: ignore[override]
+        return self.config.iters
 
     # -- refinement -----------------------------------------------------------------------------
     def refine(
@@ -208,12 +402,10 @@ class Refiner:
                 translation (m); ``s``: ``(3,)`` / ``(B, 3)`` initial box size (m).
             iters: iterations (default: the model's, 4).
         """
-        iters = self.config.iters if iters is None else int(iters)
-        if iters < 1:
-            raise ValueError(f"iters must be >= 1, got {iters}")
-        R0, t0, s0, single = _check_pose(R, t, s)
+        iters = self._iters(iters)
+        R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
-        obs = _prepare_points(points, B, single, self.config.n_obs, self.seed)
+        obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
         pri = self._prepare_prior(prior, B)
 
         hist_R = np.empty((iters, B, 3, 3), dtype=np.float32)
@@ -223,7 +415,7 @@ class Refiner:
             for lo in range(0, B, self.chunk_size):
                 sl = slice(lo, min(lo + self.chunk_size, B))
                 pose = Pose(*(self._tensor(x[sl]) for x in (R0, t0, s0)))
-                poses = self._net.iterate(self._tensor(obs[sl]), self._tensor(pri[sl]), pose, iters=iters)
+                poses = self.iterate(self._tensor(obs[sl]), self._tensor(pri[sl]), pose, iters=iters)
                 for k, p in enumerate(poses):
                     hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = (x.float().cpu().numpy() for x in p)
 
@@ -234,120 +426,22 @@ class Refiner:
         R_out, t_out, s_out = history[-1]
         return RefineResult(R_out, t_out, s_out, history)
 
-    def refine_frame(
-        self,
-        depth: np.ndarray,
-        K: np.ndarray | Intrinsics,
-        masks: np.ndarray,
-        categories: Sequence[str],
-        R: ArrayLike,
-        t: ArrayLike,
-        s: ArrayLike,
-        iters: int | None = None,
-        depth_scale: float = 1000.0,
-        instance_ids: Sequence[int] | np.ndarray | None = None,
-        prior: ArrayLike | None = None,
-        min_points: int = MIN_POINTS,
-        ball: bool = True,
-    ) -> FrameRefineResult:
-        """Refine every object of one RGB-D frame in one batch (observations built here).
+    def iterate(
+        self, obs: torch.Tensor, prior: torch.Tensor, pose: Pose, iters: int | None = None
+    ) -> list[Pose]:
+        """The network iterations behind :meth:`refine`, on tensors: no checks, no resampling.
 
-        Each object's cloud is back-projected inside its mask and ball-sampled around its initial
-        translation (:func:`catre.data.observation.observe_frame`, spec §2), then all objects whose
-        observation succeeded are refined together.
-
-        Args:
-            depth: (H, W) uint16 depth (``depth_scale`` units per metre, NOCS mm) or float metres.
-            K: (3, 3) camera matrix or :class:`~catre.data.camera.Intrinsics`.
-            masks: (B, H, W) bool masks, or an (H, W) integer instance image with ``instance_ids``.
-            categories: B category names (the bundled priors), unless ``prior`` is given.
-            R: (B, 3, 3) initial rotations; ``t``: (B, 3) translations (m); ``s``: (B, 3) sizes (m).
-            iters: iterations (default: the model's).
-            instance_ids: (B,) value of each object in an (H, W) instance image.
-            prior: optional ``(M, 3)`` / ``(B, M, 3)`` prior points instead of the bundled ones.
-            min_points: objects with fewer observed points than this are not refined (failed).
-            ball: ball sampling on (off only for the ablation).
-
-        Raises:
-            ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
-                does not raise, it is reported in ``ok`` / ``errors``.
+        ``obs: (B, N_o, 3)`` sampled observed points, ``prior: (B, N_p, 3)`` and the initial
+        ``pose = Pose(R (B, 3, 3), t (B, 3), s (B, 3))``, float32 on :attr:`device`. Runs this
+        refiner's network (precision, ``compile``) in chunks of ``chunk_size`` objects without
+        gradients and returns one ``Pose`` per iteration (default: the model's iterations);
+        ``catre bench`` times it.
         """
-        iters = self.config.iters if iters is None else int(iters)
-        if iters < 1:
-            raise ValueError(f"iters must be >= 1, got {iters}")
-        cats = list(categories)
-        B = len(cats)
-        if B == 0:  # a frame without objects: nothing to observe, nothing to refine
-            e3, e33 = np.zeros((0, 3), np.float32), np.zeros((0, 3, 3), np.float32)
-            hist = [(e33, e3, e3) for _ in range(iters)]
-            return FrameRefineResult(
-                e33,
-                e3,
-                e3,
-                hist,
-                np.zeros(0, bool),
-                [],
-                np.zeros(0, np.int64),
-                (e33, e3, e3),
-                np.zeros((0, self.config.n_obs, 3), np.float32),
-            )
-        R0, t0, s0, single = _check_pose(R, t, s)
-        if single or len(R0) != B:
-            raise ValueError(f"R, t, s must hold one pose per category ({B}), got {len(R0)}")
-        obs = observe_frame(
-            depth,
-            K,
-            masks,
-            t0,
-            s0,
-            n_points=self.config.n_obs,
-            rng=self.seed,
-            ball=ball,
-            depth_scale=depth_scale,
-            instance_ids=instance_ids,
-        )
-        ok = obs.ok.copy()
-        errors = list(obs.errors)
-        for b in np.flatnonzero(ok & (obs.n_valid < min_points)):
-            ok[b] = False
-            errors[b] = f"only {int(obs.n_valid[b])} observed point(s); at least {min_points} are needed"
-        pri = self._prepare_prior(prior if prior is not None else cats, B)
-
-        hist_R = np.broadcast_to(R0.astype(np.float32), (iters, B, 3, 3)).copy()
-        hist_t = np.broadcast_to(t0.astype(np.float32), (iters, B, 3)).copy()
-        hist_s = np.broadcast_to(s0.astype(np.float32), (iters, B, 3)).copy()
-        idx = np.flatnonzero(ok)
-        if len(idx):
-            out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx], iters=iters)
-            # A pose whose size is no longer positive (or not finite) is no pose: report it and
-            # keep the init rather than hand out an unusable box.
-            bad = ~np.all(np.isfinite(out.s) & (out.s > 0), axis=1) | ~np.all(np.isfinite(out.t), axis=1)
-            for j in np.flatnonzero(bad):
-                ok[idx[j]] = False
-                errors[idx[j]] = f"refinement diverged: size {[round(float(v), 4) for v in out.s[j]]} m"
-            good = ~bad
-            for k, (Rk, tk, sk) in enumerate(out.history):
-                sel = idx[good]
-                hist_R[k, sel], hist_t[k, sel], hist_s[k, sel] = Rk[good], tk[good], sk[good]
-        history = [(hist_R[k], hist_t[k], hist_s[k]) for k in range(iters)]
-        n_valid = np.where(ok, obs.n_valid, 0)
-        init = (R0.astype(np.float32), t0.astype(np.float32), s0.astype(np.float32))
-        return FrameRefineResult(*history[-1], history, ok, errors, n_valid, init, obs.points)
+        with torch.inference_mode():
+            return self._net.iterate(obs, prior, pose, iters=iters, chunk=self.chunk_size)
 
     def _tensor(self, x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32, device=self.device)
-
-    def _prepare_prior(self, prior: Any, B: int) -> np.ndarray:
-        if isinstance(prior, torch.Tensor):
-            prior = prior.detach().cpu().numpy()
-        if isinstance(prior, (list, tuple)) and len(prior) != B and all(isinstance(p, str) for p in prior):
-            raise ValueError(f"prior lists {len(prior)} categories but there are {B} objects")
-        pri = resolve_prior(prior, self.config.n_prior, seed=self.seed)
-        if len(pri) == 1 and B > 1:
-            pri = np.broadcast_to(pri, (B, *pri.shape[1:]))
-        if len(pri) != B:
-            raise ValueError(f"prior holds {len(pri)} shape(s) but there are {B} objects")
-        return np.ascontiguousarray(pri, dtype=np.float32)
 
     def __repr__(self) -> str:
         return (

@@ -1,12 +1,19 @@
-"""``catre baseline``: reference rows written as results files (``icp``, ``none``)."""
+"""``catre baseline``: reference rows written as results files (``icp``, ``none``).
+
+The same run as ``catre refine --method icp|none`` (:func:`catre.pipeline.refine_dataset`): the
+baselines get CATRE's masks, sampled points (N_o of the chosen model, default the shipped one) and
+per-object seeds.
+"""
 
 from __future__ import annotations
 
 import argparse
 
+from .common import add_model_args
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from catre.eval.icp import ICP_DIRECTIONS, ICP_METHODS
+    from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
 
     p = sub.add_parser(
         "baseline",
@@ -19,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "icp",
         help="Open3D ICP of the category prior at the init to the observed points",
         description="Align the bundled category prior placed at each init pose to the object's "
-        "observed points (mask + depth, ball-sampled around the init, 1024 points) with Open3D ICP. "
+        "observed points (mask + depth, ball-sampled around the init: CATRE's points) with Open3D ICP. "
         "Needs Open3D: pip install 'open3d>=0.18' (and apt-get install -y libusb-1.0-0).",
     )
     icp.add_argument("--data", required=True, help="NOCS-layout dataset (depth, masks)")
@@ -47,7 +54,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="correspondence cut-off as a fraction of the init box diagonal (default 0.25)",
     )
     icp.add_argument("--seed", type=int, default=0, help="observed-point sampling seed (default 0)")
+    icp.add_argument(
+        "--n-points", type=int, default=None, help="observed points per object (default: the model's N_o)"
+    )
     icp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_model_args(icp)
     icp.set_defaults(func=run)
     none = kinds.add_parser(
         "none",
@@ -59,8 +70,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     none.add_argument("--out", required=True, help="output directory of results_*.pkl")
     none.add_argument("--data", help="NOCS-layout dataset (needed for a JSON init: the ground truth)")
     none.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_model_args(none)
     none.set_defaults(
-        func=run, method="none", seed=0, max_iter=50, direction="scene-to-prior", max_distance=0.25
+        func=run,
+        method="none",
+        seed=0,
+        max_iter=50,
+        direction="scene-to-prior",
+        max_distance=0.25,
+        n_points=None,
     )
     p.set_defaults(func=lambda args: _no_baseline(p))
 
@@ -71,23 +89,17 @@ def _no_baseline(p: argparse.ArgumentParser) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from catre.eval.icp import run_baseline
+    from catre.pipeline import make_refiner, refine_dataset
+
+    from .common import load_model, print_refine_report
 
     if args.max_iter < 1:
         raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
-    rep = run_baseline(
-        args.method,
-        args.init,
-        args.out,
-        data=args.data,
-        seed=args.seed,
-        max_iter=args.max_iter,
-        direction=getattr(args, "direction", "scene-to-prior"),
-        max_distance=getattr(args, "max_distance", 0.25),
-        progress=not args.no_progress,
-    )
-    what = "copied" if args.method == "none" else f"refined {rep.refined} with ICP ({args.method}) of"
-    print(f"{what} {rep.objects} objects in {rep.frames} frames to {rep.out}")
-    if rep.failed:
-        print(f"{len(rep.failed)} objects kept their init (observation or ICP failed), e.g. {rep.failed[0]}")
-    return 0
+    method = "none" if args.method == "none" else "icp"
+    model = load_model(args) if args.n_points is None else None
+    refiner = make_refiner(method, model, seed=args.seed, n_obs=args.n_points, icp_method=args.method,
+                           icp_direction=args.direction, icp_max_distance=args.max_distance,
+                           icp_max_iter=args.max_iter)  # fmt: skip
+    rep = refine_dataset(args.data, args.init, args.out, refiner, progress=not args.no_progress)
+    print_refine_report(rep)
+    return 1 if rep.done == 0 else 0

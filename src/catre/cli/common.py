@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from catre.model.catre import CATRE
+
+if TYPE_CHECKING:
+    from catre.pipeline import RefineReport
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
@@ -30,38 +33,74 @@ def load_model(args: argparse.Namespace) -> CATRE:
     return load_pretrained()
 
 
-@dataclass(frozen=True)
-class RunSummary:
-    """What one ``catre refine`` run did, for its end-of-run lines.
+def add_icp_args(p: argparse.ArgumentParser) -> None:
+    """The ICP baseline's options (``--method icp``; :class:`catre.baselines.IcpRefiner`)."""
+    from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
 
-    ``unit`` names what a row of the data is ("frame" for NOCS, "image" for BOP); ``broken``
-    maps an input's id to why it was skipped; ``t_refine`` is the time spent building
-    observations and refining (s), ``wall`` the whole run's (s).
-    """
-
-    unit: str
-    source: object
-    n_obj: int
-    done: int
-    t_refine: float
-    wall: float
-    broken: dict[str, str] = field(default_factory=dict)
-    n_without_init: int = 0
-
-
-def print_run_summary(run: RunSummary, *, iters: int, device: object, precision: str) -> None:
-    """The end-of-run lines of ``catre refine``: broken inputs, uncovered inputs, speed."""
-    unit = run.unit
-    if run.broken:
-        print(f"skipped {len(run.broken)} broken {unit}(s):")
-        for fid, msg in list(run.broken.items())[:20]:
-            print(f"  {fid}: {msg}")
-        if len(run.broken) > 20:
-            print(f"  ... and {len(run.broken) - 20} more")
-    if run.n_without_init > 0:
-        print(f"{run.n_without_init} {unit}(s) of {run.source} have no init and were not written")
-    rate = run.n_obj / run.t_refine if run.t_refine > 0 else float("nan")
-    print(
-        f"speed: {rate:.1f} objects/s (observation + refinement, {iters} iterations, {device}, "
-        f"{precision}); {run.done / run.wall:.2f} {unit}s/s including file I/O"
+    g = p.add_argument_group("ICP baseline (--method icp; needs Open3D)")
+    g.add_argument(
+        "--icp-method",
+        choices=ICP_METHODS,
+        default="point",
+        help="point-to-point (rigid, default), point-to-plane (rigid), or point-to-point with uniform scale",
     )
+    g.add_argument("--icp-max-iter", type=int, default=50, help="ICP iterations (default 50)")
+    g.add_argument(
+        "--icp-direction",
+        choices=ICP_DIRECTIONS,
+        default="scene-to-prior",
+        help="ICP source -> target: observed points to the placed prior (default; right for partial "
+        "views) or the prior to the observed points",
+    )
+    g.add_argument(
+        "--icp-max-distance",
+        type=float,
+        default=0.25,
+        help="correspondence cut-off as a fraction of the init box diagonal (default 0.25)",
+    )
+
+
+def icp_options(args: argparse.Namespace) -> dict[str, object]:
+    """:func:`catre.pipeline.make_refiner`'s ICP keyword arguments from :func:`add_icp_args`."""
+    return {
+        "icp_method": args.icp_method,
+        "icp_direction": args.icp_direction,
+        "icp_max_distance": args.icp_max_distance,
+        "icp_max_iter": args.icp_max_iter,
+    }
+
+
+def print_refine_report(rep: RefineReport) -> None:
+    """The end-of-run lines of ``catre refine`` / ``catre baseline``: counts, broken inputs,
+    uncovered inputs, speed."""
+    unit = rep.unit
+    where = rep.out
+    if rep.method == "none":
+        print(f"copied the inits of {rep.done} {unit}s -> {where} (method none)")
+    else:
+        print(
+            f"refined {rep.n_obj - rep.n_failed} objects in {rep.done} {unit}s -> {where} with {rep.method} "
+            f"({rep.n_failed} objects not refined (no mask / observation failed / diverged): kept at init, "
+            "refine_ok=False)"
+        )
+    if rep.broken:
+        print(f"skipped {len(rep.broken)} broken {unit}(s):")
+        for fid, msg in list(rep.broken.items())[:20]:
+            print(f"  {fid}: {msg}")
+        if len(rep.broken) > 20:
+            print(f"  ... and {len(rep.broken) - 20} more")
+    if rep.n_without_init > 0:
+        print(f"{rep.n_without_init} {unit}(s) of {rep.source} have no init and were not written")
+    for note in rep.notes[:10]:
+        print(f"note: {note}")
+    if len(rep.notes) > 10:
+        print(f"  ... and {len(rep.notes) - 10} more notes")
+    if rep.vis:
+        print(f"wrote {len(rep.vis)} annotated {unit}(s) to {rep.vis[0].parent}")
+    if rep.method != "none":
+        rate = rep.objects_per_s
+        per_s = rep.done / rep.wall if rep.wall > 0 else float("nan")
+        print(
+            f"speed: {rate:.1f} objects/s (observation + refinement, {rep.iters} iterations, {rep.device}, "
+            f"{rep.precision}); {per_s:.2f} {unit}s/s including file I/O"
+        )

@@ -6,13 +6,13 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from catre.eval.perturb import PROFILE_NAMES
+    from catre.data.perturb import PROFILE_NAMES
 
     p = sub.add_parser(
         "perturb",
         help="turn ground truth into an init-pose file (gt + noise, or NOCS/SPD/DualPoseNet-like)",
         description="Perturb the ground truth of a NOCS-layout dataset into init poses: 'gt-noise' "
-        "is the training noise (spec §5) scaled by --multiplier; 'nocs', 'spd' and 'dualposenet' are "
+        "is the training noise (DESIGN.md §5) scaled by --multiplier; 'nocs', 'spd' and 'dualposenet' are "
         "error models calibrated to those estimators' published REAL275 numbers (missed objects, "
         "scores, eroded/dilated masks and mug-handle flag errors included). Deterministic per --seed.",
     )
@@ -38,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from catre.eval.perturb import perturb_dataset
+    from catre.data.perturb import perturb_dataset
 
     rep = perturb_dataset(
         args.data,

@@ -50,3 +50,30 @@ def load_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:
 def natural_key(s: str) -> list[Any]:
     """Sort key that orders ``scene_2`` before ``scene_10``."""
     return [int(x) if x.isdigit() else x for x in re.split(r"(\d+)", s)]
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename, so a
+    reader (or a killed run) never sees a half-written file. Creates the parent folders.
+
+    Raises:
+        ValueError: ``path`` is an existing directory, or cannot be written (naming it).
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p} is a directory; a file path is needed")
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with tmp.open("wb") as f:
+            f.write(data)
+        os.replace(tmp, p)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ValueError(f"cannot write {p}: {exc.strerror or exc}") from exc
+    return p
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    """:func:`atomic_write_bytes` of UTF-8 ``text``."""
+    return atomic_write_bytes(path, text.encode("utf-8"))

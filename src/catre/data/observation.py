@@ -1,4 +1,4 @@
-"""Observed-point sampling (spec §2): depth + instance mask -> a fixed-size object point cloud.
+"""Observed-point sampling (DESIGN.md §2): depth + instance mask -> a fixed-size object point cloud.
 
 Steps per object: back-project the depth inside the mask, keep the points in a ball around the
 initial translation (radius ``0.6 * ||s_init||``, grown x1.2 until something survives), then draw
@@ -229,7 +229,7 @@ def observe_object(
     ball_grow: float = 1.2,
     ball_max_tries: int = 10,
 ) -> ObservedPoints:
-    """Observed cloud of one object (spec §2 "Observed-point sampling").
+    """Observed cloud of one object (DESIGN.md §2, observed-point sampling).
 
     Args:
         depth: (H, W) uint16 depth (``depth_scale`` units per metre) or float metres.
@@ -289,7 +289,7 @@ def observe_frame(
     t_inits: np.ndarray,
     s_inits: np.ndarray,
     n_points: int = 1024,
-    rng: RngLike = None,
+    rng: RngLike | Sequence[np.random.Generator] = None,
     ball: bool = True,
     depth_scale: float = 1000.0,
     instance_ids: Sequence[int] | np.ndarray | None = None,
@@ -312,7 +312,9 @@ def observe_frame(
     Returns:
         A :class:`FrameObservation`. Frame-level problems (bad depth, K, shapes) raise
         ``ValueError``; a failing object does not: it is reported in ``ok``/``errors`` and its
-        points are zeros. Objects are sampled in order from one generator, so a seed fixes all.
+        points are zeros. ``rng`` is one generator / seed for all objects (sampled in order), or
+        a list of B generators, one per object (then an object's points do not depend on the
+        others).
     """
     _check_n(n_points)
     if ball:
@@ -347,7 +349,12 @@ def observe_frame(
     if s.shape != (B, 3):
         raise ValueError(f"s_inits must have shape ({B}, 3), got {s.shape}")
 
-    g = _as_rng(rng)
+    if isinstance(rng, (list, tuple)) and rng and all(isinstance(r, np.random.Generator) for r in rng):
+        if len(rng) != B:
+            raise ValueError(f"rng holds {len(rng)} generators for {B} objects")
+        gens = [_as_rng(r) for r in rng]
+    else:
+        gens = [_as_rng(rng)] * B  # type: ignore[arg-type]
     points = np.zeros((B, n_points, 3), dtype=np.float32)
     ok = np.zeros(B, dtype=bool)
     n_valid = np.zeros(B, dtype=np.int64)
@@ -357,6 +364,7 @@ def observe_frame(
         try:
             tb = check_vec3(t[b], "t_init")
             sb = check_vec3(s[b], "s_init")
+            g = gens[b]
             obs = _observe(z, intr, mb, tb, sb, n_points, g, ball, ball_ratio, ball_grow, ball_max_tries)
         except ObservationError as exc:
             errors[b], reasons[b] = str(exc), exc.reason

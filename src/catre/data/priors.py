@@ -1,4 +1,4 @@
-"""Shape priors (spec §1, §3 ablations, §8): category mean shapes, box corners, axis points, FPS.
+"""Shape priors (DESIGN.md §1, §3 ablations, §8): category mean shapes, box corners, axis points, FPS.
 
 A prior is a set of object-frame points normalised to a box of side 1 (it is scaled by the size
 ``s`` in ``x = R @ (s * p) + t``). Normalisation follows the reference's own file
@@ -219,7 +219,8 @@ def resolve_prior(prior: np.ndarray | str | Sequence[str], n_points: int, seed: 
             name (the bundled prior), or a sequence of names (one per batch item).
         n_points: points per prior. M > n_points: farthest-point sampling; M < n_points: every
             point once plus seeded draws with replacement.
-        seed: seed of the resampling (FPS start points / draws).
+        seed: seed of the resampling (FPS start points / draws); each item is resampled with
+            its own generator of this seed, so the same shape always gives the same points.
 
     Returns:
         (B, n_points, 3) float32 (B = 1 for a single array or name).
@@ -250,5 +251,5 @@ def resolve_prior(prior: np.ndarray | str | Sequence[str], n_points: int, seed: 
         if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
             raise ValueError("prior contains NaN, inf or non-numbers")
         items = list(a.astype(np.float32))
-    rng = np.random.default_rng(seed)
-    return np.stack([_resample(x, n_points, rng) for x in items]).astype(np.float32)
+    # a fresh generator per item: a prior must not depend on its position in the batch
+    return np.stack([_resample(x, n_points, np.random.default_rng(seed)) for x in items]).astype(np.float32)

@@ -1,4 +1,4 @@
-"""Prediction files users already have (spec §8): per-image ``results_*.pkl`` and the init JSON.
+"""Prediction files users already have (DESIGN.md §8): per-image ``results_*.pkl`` and the init JSON.
 
 (a) ``results_*.pkl`` (NOCS / SPD / DualPoseNet / SGPA): one dict per image with ``gt_*`` and
 ``pred_*`` arrays; ``*_RTs`` are 4x4 with rotation block ``nocs_scale * R`` and ``*_scales`` are
@@ -35,7 +35,8 @@ from ..checks import ROTATION_ATOL
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from ..geometry.transforms import pose_from_srt
-from .io import load_json, load_pickle, natural_key
+from .inits import mask_box
+from .io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
 from .types import ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -322,12 +323,9 @@ def write_results_pkl(
     ``extra``: additional keys stored alongside (must not clash with the standard keys).
     Returns the path written.
     """
-    p = Path(path)
     d = result_to_dict(result, extra)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    with p.open("wb") as f:
-        pickle.dump(d, f, protocol=pickle.HIGHEST_PROTOCOL)
-    return p
+    # temp file + rename: a killed run never leaves a truncated results file behind
+    return atomic_write_bytes(path, pickle.dumps(d, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 # ----------------------------------------------------------------------------- init JSON
@@ -485,14 +483,6 @@ def read_init_json(
     return out
 
 
-def _mask_bbox(mask: np.ndarray) -> list[int] | None:
-    """``[x1, y1, x2, y2]`` of a mask's pixels (exclusive max, as NOCS boxes), None when empty."""
-    ys, xs = np.nonzero(mask)
-    if len(ys) == 0:
-        return None
-    return [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
-
-
 def write_init_json(
     path: str | os.PathLike[str],
     inits: Mapping[str, Iterable[ObjectAnnotation]],
@@ -521,7 +511,8 @@ def write_init_json(
                 y1, x1, y2, x2 = obj.bbox
                 e["bbox_est"] = [x1, y1, x2, y2]
             elif obj.mask is not None:
-                e["bbox_est"] = _mask_bbox(obj.mask)
+                box = mask_box(obj.mask)
+                e["bbox_est"] = None if box is None else [box[1], box[0], box[3], box[2]]
             if obj.score is not None:
                 e["score"] = float(obj.score)
             e["mug_handle"] = int(obj.handle_visible)
@@ -530,10 +521,7 @@ def write_init_json(
             e.update(obj.extra.get("init_json", {}))
             entries.append(e)
         out[str(fid)] = entries
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(out))
-    return p
+    return atomic_write_text(path, json.dumps(out))
 
 
 def read_raw_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:

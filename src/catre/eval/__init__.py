@@ -47,7 +47,6 @@ from .tracking import (
     TrackingReport,
     box_iou_frames,
     evaluate_tracking,
-    match_nearest,
     pair_tracking_results,
     tracking_table,
 )
@@ -75,7 +74,6 @@ __all__ = [
     "iou_matrix",
     "iteration_table",
     "match_iou",
-    "match_nearest",
     "match_pose",
     "mspd",
     "mssd",

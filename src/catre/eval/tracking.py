@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..data.inits import match_nearest
 from ..geometry.boxes import aabb_iou_3d, transform_box
 from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric, y_symmetry_rotations
 from .pose import rotation_error_deg, translation_error_cm
@@ -31,7 +32,6 @@ __all__ = [
     "TrackingReport",
     "box_iou_frames",
     "evaluate_tracking",
-    "match_nearest",
     "pair_tracking_results",
     "tracking_table",
 ]
@@ -153,46 +153,6 @@ def evaluate_tracking(
 
 
 # ----------------------------------------------------------------------------- pairing
-def match_nearest(
-    classes_a: Sequence[str | int] | np.ndarray,
-    t_a: np.ndarray,
-    classes_b: Sequence[str | int] | np.ndarray,
-    t_b: np.ndarray,
-) -> list[tuple[int, int]]:
-    """One-to-one matching of ``a`` to ``b`` within a class, closest translations first (greedy).
-
-    Args:
-        classes_a: (A,) class names or ids; t_a: (A, 3) translations (metres).
-        classes_b: (B,) class names or ids; t_b: (B, 3).
-
-    Returns:
-        ``[(i, j), ...]`` sorted by ``i``; an entry of either side left without a partner of its
-        class is absent. Ties go to the lower indices (deterministic).
-    """
-    ca, cb = np.asarray(classes_a).reshape(-1), np.asarray(classes_b).reshape(-1)
-    ta = np.asarray(t_a, dtype=np.float64).reshape(-1, 3)
-    tb = np.asarray(t_b, dtype=np.float64).reshape(-1, 3)
-    if len(ca) != len(ta) or len(cb) != len(tb):
-        raise ValueError(f"classes and translations disagree: {len(ca)}/{len(ta)}, {len(cb)}/{len(tb)}")
-    if not len(ta) or not len(tb):
-        return []
-    d = np.linalg.norm(ta[:, None] - tb[None], axis=-1)  # (A, B)
-    d = np.where(ca[:, None] == cb[None], d, np.inf)
-    used_a: set[int] = set()
-    used_b: set[int] = set()
-    out: list[tuple[int, int]] = []
-    for flat in np.argsort(d, axis=None, kind="stable"):
-        i, j = divmod(int(flat), len(tb))
-        if not np.isfinite(d[i, j]):
-            break  # the rest are other-class pairs
-        if i in used_a or j in used_b:
-            continue
-        used_a.add(i)
-        used_b.add(j)
-        out.append((i, j))
-    return sorted(out)
-
-
 @dataclass
 class TrackingPairs:
     """Tracked predictions paired with their gt objects: one row per (frame, tracked object).

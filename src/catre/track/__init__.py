@@ -1,8 +1,6 @@
-"""catre.track: multi-object 9-DoF tracking with CATRE (:class:`Tracker`), CAPTRA's init jitter and
-user-supplied init files (:mod:`.inits`)."""
+"""catre.track: multi-object 9-DoF tracking with CATRE (:class:`Tracker`) and CAPTRA's init jitter.
+Init files are read by :mod:`catre.data.inits`; whole sequences run in :mod:`catre.pipeline.track`."""
 
-from .inits import match_inits as match_inits
-from .inits import read_track_inits as read_track_inits
 from .tracker import CAPTRA_JITTER as CAPTRA_JITTER
 from .tracker import Jitter as Jitter
 from .tracker import Tracker as Tracker

@@ -9,8 +9,10 @@ join corners that differ in one coordinate sign. Axes are :func:`catre.geometry.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from itertools import combinations
+from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -27,6 +29,7 @@ __all__ = [
     "annotate",
     "draw_pose",
     "project",
+    "save_annotated",
 ]
 
 Color = tuple[int, int, int]
@@ -160,3 +163,25 @@ def annotate(
             d.rectangle([4, y + 2, 14, y + 10], fill=color)
             d.text((18, y), name, fill=color)
     return img
+
+
+def save_annotated(
+    path: str | os.PathLike[str],
+    image: np.ndarray | Image.Image,
+    K: np.ndarray | Intrinsics,
+    gt: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]] = (),
+    init: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]] = (),
+    refined: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]] = (),
+    labels: Sequence[str] | None = None,
+) -> Path:
+    """:func:`annotate` ``image`` and write it to ``path`` (PNG / JPEG by suffix, written to a
+    temporary file and renamed, so a killed run leaves no half image). Returns the path."""
+    p = Path(path)
+    if p.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"path must name a .png or .jpg image, got {str(p)!r}")
+    img = annotate(image, K, gt, init, refined, labels=labels)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.tmp")
+    img.save(tmp, format="PNG" if p.suffix.lower() == ".png" else "JPEG")
+    os.replace(tmp, p)
+    return p
