@@ -1,8 +1,10 @@
-"""Baselines that write the same results files as the refiner: ICP (Open3D) and "no refinement".
+"""The ICP baseline (Open3D) behind the refiner's interface (:class:`IcpRefiner`).
 
 ICP aligns the category prior placed at the init pose (``x = R (s * p) + t``, the bundled prior
-of :func:`catre.data.priors.bundled_prior`) to the observed points the refiner would see (the
-instance mask back-projected and ball-sampled around the init, 1024 points, spec §2):
+of :func:`catre.data.priors.bundled_prior` at its full 1024 points) to the observed points. Run
+through :meth:`catre.refiner.FrameRefiner.refine_frame` (``catre refine --method icp``), those are
+exactly the points CATRE sees: the same mask, back-projected and ball-sampled around the init
+(the paper's Sec. 3.2), the same N_o and the same per-object seeds.
 
 - ``point``: rigid point-to-point ICP;
 - ``point-scale``: point-to-point with a uniform scale (Umeyama similarity); the similarity
@@ -17,37 +19,30 @@ with the SPD-profile init, rigid point-to-point reaches 5°2cm 64 scene-to-prior
 prior-to-scene). ``"prior-to-scene"`` (normals then on the observed points) is kept for
 comparison.
 
-``none`` copies the init poses unchanged (the "no refinement" row).
-
 Open3D is an optional extra (``pip install "catre[icp]"``); :func:`require_open3d` says how to
 install it when it is missing.
 """
 
 from __future__ import annotations
 
-import logging
-import os
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
-from ..data.types import Frame, ObjectAnnotation
+from ..checks import check_pose
+from ..refiner import ArrayLike, FrameRefiner, RefineResult, prepare_points
 
 __all__ = [
     "ICP_DIRECTIONS",
     "ICP_METHODS",
-    "BaselineReport",
+    "IcpRefiner",
     "IcpResult",
+    "NoRefiner",
     "icp_refine",
-    "read_inits",
     "require_open3d",
-    "run_baseline",
 ]
-
-_log = logging.getLogger(__name__)
 
 IcpMethod = Literal["point", "plane", "point-scale"]
 ICP_METHODS: tuple[str, ...] = ("point", "plane", "point-scale")
@@ -180,217 +175,94 @@ def icp_refine(
     return IcpResult(Q @ R, c * (Q @ t) + u, c * s, float(res.fitness), float(res.inlier_rmse))
 
 
-# ----------------------------------------------------------------------------- init files
-@dataclass
-class InitFrame:
-    """The inits of one frame, with the gt they came with (results-format inits only).
-
-    Attributes:
-        frame_id: ``"scene_1/0000"``.
-        preds: the init objects (``inst_id`` = index).
-        result: the source :class:`~catre.data.results.ImageResult` (results format) or None.
-        pred_inst_ids: (P,) gt instance id of each prediction when the file names them, or None.
-    """
-
-    frame_id: str
-    preds: list[ObjectAnnotation]
-    result: Any = None
-    pred_inst_ids: np.ndarray | None = None
-
-
-def read_inits(path: str | os.PathLike[str]) -> tuple[str, list[InitFrame]]:
-    """Read an init-pose file in either format: ``("results" | "json", frames)``.
-
-    A directory or a ``.pkl`` is read with :func:`catre.data.results.read_results_dir`, anything
-    else with :func:`catre.data.results.read_init_json`. ``pred_inst_ids`` (written by
-    ``catre perturb``) or the JSON ``inst_id`` field name each prediction's gt instance.
-    """
-    from ..data.results import read_init_json, read_results_dir
-
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"init file not found: {p}")
-    if p.is_dir() or p.suffix.lower() in (".pkl", ".pickle"):
-        frames = []
-        for r in read_results_dir(p):
-            if r.frame_id is None:
-                raise ValueError(f"{r.source}: cannot tell the frame (no image_path, no scene_k_XXXX name)")
-            ids = r.extra.get("pred_inst_ids")
-            ids = np.asarray(ids).reshape(-1) if ids is not None else None
-            if ids is not None and len(ids) != len(r.pred):
-                ids = None
-            frames.append(InitFrame(r.frame_id, r.pred, r, ids))
-        return "results", frames
-    out = []
-    for fid, objs in read_init_json(p).items():
-        ids = [o.extra.get("init_json", {}).get("inst_id") for o in objs]
-        arr = np.asarray(ids, dtype=np.int64) if objs and all(i is not None for i in ids) else None
-        out.append(InitFrame(fid, objs, None, arr))
-    return "json", out
-
-
-def _box_iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two ``(y1, x1, y2, x2)`` boxes."""
-    h = min(a[2], b[2]) - max(a[0], b[0])
-    w = min(a[3], b[3]) - max(a[1], b[1])
-    if h <= 0 or w <= 0:
-        return 0.0
-    inter = h * w
-    area = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / area) if area > 0 else 0.0
-
-
-def _masks_for(init: InitFrame, frame: Frame) -> list[np.ndarray | None]:
-    """The mask of each prediction: its own (JSON), the named gt instance's, or the gt instance
-    of the same class whose 2D box overlaps most (IoU >= 0.5), else None."""
-    out: list[np.ndarray | None] = []
-    by_id = {o.inst_id: o for o in frame.objects}
-    for i, p in enumerate(init.preds):
-        if p.mask is not None:
-            out.append(np.asarray(p.mask, dtype=bool))
-            continue
-        if init.pred_inst_ids is not None and int(init.pred_inst_ids[i]) in by_id:
-            out.append(frame.instance_mask(int(init.pred_inst_ids[i])))
-            continue
-        best, best_iou = None, 0.5
-        for g in frame.objects:
-            if g.class_id == p.class_id and g.bbox is not None and p.bbox is not None:
-                iou = _box_iou(p.bbox, g.bbox)
-                if iou >= best_iou:
-                    best, best_iou = g, iou
-        out.append(frame.instance_mask(best.inst_id) if best is not None else None)
-    return out
-
-
-@dataclass
-class BaselineReport:
-    """What :func:`run_baseline` did.
-
-    Attributes:
-        out: results directory; frames / objects: counts written; refined: objects ICP moved;
-        failed: objects kept at their init, with the reason.
-    """
-
-    out: Path
-    frames: int = 0
-    objects: int = 0
-    refined: int = 0
-    failed: list[str] = field(default_factory=list)
-
-
-def _iter_frames(inits: list[InitFrame], progress: bool, desc: str) -> Iterator[InitFrame]:
-    from tqdm import tqdm
-
-    yield from tqdm(inits, desc=desc, unit="frame", disable=not progress)
-
-
-def _result_for(init: InitFrame, preds: list[ObjectAnnotation], data: str | None) -> Any:
-    """The :class:`ImageResult` to write: the source's gt (results) or the dataset's (JSON)."""
-    from ..data import nocs
-    from ..data.results import ImageResult
-
-    if init.result is not None:
-        return replace(init.result, pred=preds)
-    if data is None:
-        raise ValueError("--data is needed to take the ground truth of a JSON init from the dataset")
-    gt = nocs.read_annotations(data, init.frame_id)
-    return ImageResult(gt=gt, pred=preds, image_path=init.frame_id, frame_id=init.frame_id)
-
-
-def run_baseline(
-    method: Literal["none", "point", "plane", "point-scale"],
-    init: str | os.PathLike[str],
-    out: str | os.PathLike[str],
-    data: str | os.PathLike[str] | None = None,
-    seed: int = 0,
-    n_points: int = 1024,
-    max_iter: int = 50,
-    direction: IcpDirection = "scene-to-prior",
-    max_distance: float = 0.25,
-    progress: bool = True,
-    priors: Mapping[str, np.ndarray] | None = None,
-) -> BaselineReport:
-    """Run a baseline on every frame of ``init`` and write ``results_*.pkl`` files to ``out``.
+class IcpRefiner(FrameRefiner):
+    """ICP (:func:`icp_refine`) per object, behind :class:`~catre.refiner.FrameRefiner`.
 
     Args:
-        method: ``"none"`` (copy the inits) or an ICP method (:data:`ICP_METHODS`).
-        init: results directory / pickle, or the reference init JSON.
-        data: the NOCS-layout dataset (depth and masks for ICP; gt for JSON inits).
-        seed: seed of the observed-point sampling (per frame: ``(seed, crc32(frame id))``).
-        n_points: observed points per object (the refiner's N_o).
-        max_iter, direction, max_distance: see :func:`icp_refine`.
-        priors: category -> (M, 3) prior override (default: the bundled priors).
+        method, direction, max_distance, max_iter: see :func:`icp_refine`.
+        n_obs: observed points per object; give CATRE's N_o so both see the same points.
+        n_prior: prior points (None: the bundled prior as it is, 1024 points).
+        seed: seed of the point sampling (as :class:`~catre.Refiner`'s).
 
-    Results-format inits keep their source file names and every other key (``none`` writes the
-    same arrays back); JSON inits become ``results_<scene>_<frame>.pkl`` with the dataset's gt.
-    Objects whose observation or ICP fails keep their init pose and are listed in ``failed``.
+    :meth:`refine` returns one history entry (ICP runs to convergence, it has no iterations to
+    report); ``iters`` is accepted and ignored. A degenerate ICP transform keeps the init.
     """
-    import zlib
 
-    from ..data import nocs
-    from ..data.observation import observe_object
-    from ..data.priors import bundled_prior
-    from ..data.results import write_results_pkl
-    from .perturb import results_name
-
-    if method not in ("none", *ICP_METHODS):
-        raise ValueError(f"method must be 'none' or one of {ICP_METHODS}, got {method!r}")
-    if method != "none":
+    def __init__(
+        self,
+        method: IcpMethod = "point",
+        *,
+        direction: IcpDirection = "scene-to-prior",
+        max_distance: float = 0.25,
+        max_iter: int = 50,
+        n_obs: int = 1024,
+        n_prior: int | None = None,
+        seed: int = 0,
+    ) -> None:
         require_open3d()
-        if data is None:
-            raise ValueError("ICP needs --data (depth and masks of the frames)")
-    _, frames = read_inits(init)
-    # A source pickle holding several images cannot give its name to each of them.
-    per_source: dict[Any, int] = {}
-    for fr in frames:
-        src = fr.result.source if fr.result is not None else None
-        per_source[src] = per_source.get(src, 0) + 1
-    rep = BaselineReport(Path(out))
-    prior_cache: dict[str, np.ndarray] = dict(priors or {})
-    for fr in _iter_frames(frames, progress, f"baseline {method}"):
-        preds = fr.preds
-        if method != "none" and preds:
-            frame = nocs.read_frame(data, fr.frame_id)  # type: ignore[arg-type]
-            rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(fr.frame_id.encode())])
-            masks = _masks_for(fr, frame)
-            new = []
-            for p, m in zip(preds, masks, strict=True):
-                where = f"{fr.frame_id} pred {p.inst_id} ({p.category})"
-                if m is None:
-                    rep.failed.append(f"{where}: no mask found for the prediction")
-                    new.append(p)
-                    continue
-                try:
-                    obs = observe_object(
-                        frame.depth,
-                        frame.intrinsics,
-                        m,
-                        p.t,
-                        p.size,
-                        n_points,
-                        rng,
-                        depth_scale=frame.depth_scale,
-                    )
-                    if p.category not in prior_cache:
-                        prior_cache[p.category] = bundled_prior(p.category)
-                    prior = prior_cache[p.category]
-                    r = icp_refine(
-                        obs.points, prior, p.R, p.t, p.size, method, direction, max_distance, max_iter
-                    )
-                except ValueError as exc:
-                    rep.failed.append(f"{where}: {exc}")
-                    new.append(p)
-                    continue
-                new.append(replace(p, R=r.R, t=r.t, size=r.s, extra={}))
-                rep.refined += 1
-            preds = new
-        res = _result_for(fr, preds, None if data is None else str(data))
-        src = fr.result.source if fr.result is not None else None
-        own = src is not None and per_source[src] == 1 and src.name.startswith("results_")
-        name = src.name if own else results_name(fr.frame_id)
-        write_results_pkl(rep.out / name, res)
-        rep.frames += 1
-        rep.objects += len(preds)
-    for msg in rep.failed:
-        _log.warning("kept the init: %s", msg)
-    return rep
+        if method not in ICP_METHODS:
+            raise ValueError(f"method must be one of {ICP_METHODS}, got {method!r}")
+        if direction not in ICP_DIRECTIONS:
+            raise ValueError(f"direction must be one of {ICP_DIRECTIONS}, got {direction!r}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ValueError(f"max_iter must be a whole number >= 1, got {max_iter}")
+        if n_obs < 1:
+            raise ValueError(f"n_obs must be >= 1, got {n_obs}")
+        self.method: IcpMethod = method
+        self.direction: IcpDirection = direction
+        self.max_distance = float(max_distance)
+        self.max_iter = int(max_iter)
+        self.n_obs, self.n_prior, self.seed, self.iters = int(n_obs), n_prior, int(seed), 1
+        self.name = f"icp-{method}"
+
+    def refine(
+        self,
+        points: ArrayLike,
+        prior: ArrayLike | str | Sequence[str],
+        R: ArrayLike,
+        t: ArrayLike,
+        s: ArrayLike,
+        iters: int | None = None,
+    ) -> RefineResult:
+        """Align each object's prior to its points: shapes as :meth:`catre.Refiner.refine`."""
+        self._iters(iters)
+        R0, t0, s0, single = check_pose(R, t, s)
+        B = len(R0)
+        obs = prepare_points(points, B, single, self.n_obs, self.seed)
+        pri = self._prepare_prior(prior, B)
+        out = [
+            icp_refine(obs[i], pri[i], R0[i], t0[i], s0[i], self.method, self.direction,
+                       self.max_distance, self.max_iter)
+            for i in range(B)
+        ]  # fmt: skip
+        Rs = np.stack([r.R for r in out]).astype(np.float32)
+        ts = np.stack([r.t for r in out]).astype(np.float32)
+        ss = np.stack([r.s for r in out]).astype(np.float32)
+        if single:
+            Rs, ts, ss = Rs[0], ts[0], ss[0]
+        return RefineResult(Rs, ts, ss, [(Rs, ts, ss)])
+
+
+class NoRefiner(FrameRefiner):
+    """The "no refinement" row: every pose is returned as given (one history entry)."""
+
+    name = "none"
+
+    def __init__(self, n_obs: int = 1024, seed: int = 0) -> None:
+        self.n_obs, self.n_prior, self.seed, self.iters = int(n_obs), None, int(seed), 1
+
+    def refine(
+        self,
+        points: ArrayLike,
+        prior: ArrayLike | str | Sequence[str],
+        R: ArrayLike,
+        t: ArrayLike,
+        s: ArrayLike,
+        iters: int | None = None,
+    ) -> RefineResult:
+        """The init ``(R, t, s)`` unchanged (float32, as every refiner returns)."""
+        R0, t0, s0, single = check_pose(R, t, s)
+        Rs, ts, ss = (x.astype(np.float32) for x in (R0, t0, s0))
+        if single:
+            Rs, ts, ss = Rs[0], ts[0], ss[0]
+        return RefineResult(Rs, ts, ss, [(Rs, ts, ss)])

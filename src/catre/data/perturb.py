@@ -1,12 +1,12 @@
-"""Initial poses from ground truth: the training noise of spec §5 and detector-like profiles.
+"""Initial poses from ground truth: the training noise of DESIGN.md §5 and detector-like profiles.
 
-``gt-noise`` is the training distribution (spec §5, :class:`catre.data.dataset.InitNoise`): per
+``gt-noise`` is the training distribution (DESIGN.md §5, :class:`catre.data.dataset.InitNoise`): per
 object one std drawn from each table, rotation {10, 5, 2.5, 1.25}° about a random axis (capped at
 45°), translation {2, 1, 0.5} cm and size {1, 0.5, 0.2} cm per axis, init z >= 0.1 m and sides
 >= 0.04 m. ``multiplier`` scales every std and the rotation cap (the robustness study: the same
 noise, k times larger).
 
-``nocs``, ``spd`` and ``dualposenet`` imitate those estimators on REAL275 (spec §6): a two-part
+``nocs``, ``spd`` and ``dualposenet`` imitate those estimators on REAL275 (DESIGN.md §6): a two-part
 mixture per object ("good" and "bad" estimates sharing one draw, so a bad rotation comes with a bad
 translation and size, as for a wrong NOCS map), rotation error about a random axis (half-normal
 angle), translation error larger along the viewing ray (depth is the hard direction), relative
@@ -35,12 +35,12 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from ..data.dataset import InitNoise
-from ..data.types import Frame, ObjectAnnotation
+from .dataset import InitNoise
+from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, mask_box, results_name
+from .types import Frame, ObjectAnnotation
 
 __all__ = [
     "GT_NOISE",
-    "PRED_INST_IDS_KEY",
     "PROFILES",
     "PROFILE_NAMES",
     "GtNoise",
@@ -53,17 +53,12 @@ __all__ = [
     "perturb_mask",
     "perturb_objects",
     "profile_by_name",
-    "results_name",
 ]
 
 _log = logging.getLogger(__name__)
 
 #: The four profile names accepted by :func:`perturb_objects` / ``catre perturb --profile``.
 PROFILE_NAMES: tuple[str, ...] = ("gt-noise", "nocs", "spd", "dualposenet")
-
-#: Key under which the source gt instance id of a prediction is kept (results: ``pred_inst_ids``;
-#: JSON: an ``inst_id`` entry field), so that a baseline can find the object's mask.
-PRED_INST_IDS_KEY = "pred_inst_ids"
 
 
 @dataclass(frozen=True)
@@ -117,7 +112,7 @@ class NoiseProfile:
 # --seed 100..103`, 800 frames, 2819 objects), each set scored on its own and the scores averaged
 # (the AP of a set depends on its size, so this is the expected score on a 200-frame test set),
 # fitting the good/bad stds and the bad fraction (and error_spread for NOCS) by weighted least
-# squares on the spec §6 rows (weight 1 on the numbers below, 0.3 on the rest of the row).
+# squares on DESIGN.md §6 rows (weight 1 on the numbers below, 0.3 on the rest of the row).
 # Mean over the four sets reached (target):
 #   nocs (seed 2):       IoU75 9.0 (9.0), 5°2cm 7.0 (7.3), 5° 11.0 (10.8), 2cm 37.9 (37.8)
 #   spd (seeds 0, 1):    IoU75 27.0 (27.0), 5°2cm 19.9 (19.1), 5° 24.1 (23.8), 2cm 68.5 (68.6)
@@ -137,7 +132,7 @@ PROFILES: dict[str, NoiseProfile] = {
         ray_factor=2.0,
         size_rel=(0.2032, 0.8977),
         error_spread=0.472,
-        note="calibrated to NOCS (init) on REAL275, spec §6",
+        note="calibrated to NOCS (init) on REAL275, DESIGN.md §6",
     ),
     "spd": NoiseProfile(
         name="spd",
@@ -147,7 +142,7 @@ PROFILES: dict[str, NoiseProfile] = {
         trans_cm=(0.533, 2.933),
         ray_factor=2.0,
         size_rel=(0.1277, 0.1370),
-        note="calibrated to SPD (init) on REAL275, spec §6",
+        note="calibrated to SPD (init) on REAL275, DESIGN.md §6",
     ),
     "dualposenet": NoiseProfile(
         name="dualposenet",
@@ -157,14 +152,14 @@ PROFILES: dict[str, NoiseProfile] = {
         trans_cm=(0.561, 3.444),
         ray_factor=2.0,
         size_rel=(0.1123, 0.1538),
-        note="calibrated to DualPoseNet (init) on REAL275, spec §6 (5° and 2cm chosen)",
+        note="calibrated to DualPoseNet (init) on REAL275, DESIGN.md §6 (5° and 2cm chosen)",
     ),
 }
 
 
 @dataclass(frozen=True)
 class GtNoise(InitNoise):
-    """The training init noise of spec §5 (the ``gt-noise`` profile: the std tables and bounds
+    """The training init noise of DESIGN.md §5 (the ``gt-noise`` profile: the std tables and bounds
     of :class:`catre.data.dataset.InitNoise`) plus the detector effects of a results file."""
 
     miss_rate: float = 0.0
@@ -176,7 +171,7 @@ GT_NOISE = GtNoise()
 
 
 def gt_noise(multiplier: float = 1.0) -> GtNoise:
-    """The spec §5 noise with every std (and the 45° cap, up to 180°) times ``multiplier``."""
+    """The DESIGN.md §5 noise with every std (and the 45° cap, up to 180°) times ``multiplier``."""
     m = _check_multiplier(multiplier)
     g = GT_NOISE
     return replace(
@@ -301,7 +296,7 @@ def _mixture_pose(
 def _gt_noise_pose(
     obj: ObjectAnnotation, g: GtNoise, d: _Draws
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """``(R, t, size, score)`` under the spec §5 training noise (one std per table and object)."""
+    """``(R, t, size, score)`` under DESIGN.md §5 training noise (one std per table and object)."""
 
     def pick(table: tuple[float, ...], u: float) -> float:
         return table[min(int(u * len(table)), len(table) - 1)]
@@ -344,12 +339,6 @@ def perturb_mask(mask: np.ndarray, pixels: int) -> np.ndarray:
     out = np.zeros_like(m)
     out[y0:y1, x0:x1] = new
     return out
-
-
-def _mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """``(y1, x1, y2, x2)`` of a non-empty mask (exclusive max, as the NOCS boxes)."""
-    ys, xs = np.nonzero(mask)
-    return int(ys.min()), int(xs.min()), int(ys.max()) + 1, int(xs.max()) + 1
 
 
 def perturb_objects(
@@ -396,7 +385,7 @@ def perturb_objects(
             k = min(int(d.u_mask * (2 * mask_px + 1)), 2 * mask_px) - mask_px
             mask = perturb_mask(masks[obj.inst_id], k)
             if mask.any():
-                bbox = _mask_bbox(mask)
+                bbox = mask_box(mask)
         out.append(
             ObjectAnnotation(
                 inst_id=len(out),
@@ -445,11 +434,6 @@ class PerturbReport:
     files: list[Path] = field(default_factory=list)
 
 
-def results_name(frame_id: str) -> str:
-    """``results_<scene>_<frame>.pkl`` for ``"scene_1/0000"`` (the id is recoverable from it)."""
-    return "results_" + frame_id.replace("\\", "/").strip("/").replace("/", "_") + ".pkl"
-
-
 def perturb_dataset(
     data: str | os.PathLike[str],
     profile: str,
@@ -465,9 +449,10 @@ def perturb_dataset(
 
     ``fmt="results"``: ``out`` is a directory of ``results_*.pkl`` (gt from the labels; preds
     the perturbed poses; ``image_path`` = frame id; ``pred_inst_ids`` = the gt instance id of
-    each prediction). ``fmt="json"``: ``out`` is the reference init JSON (absolute sizes,
-    ``pose_est``, ``bbox_est``, ``score``, ``mug_handle``, ``segmentation`` of the perturbed
-    mask, plus ``inst_id``).
+    each prediction; ``pred_masks_rle`` = the profile's detection mask of each prediction, COCO
+    RLE, as :mod:`catre.data.inits` reads it). ``fmt="json"``: ``out`` is the reference init
+    JSON (absolute sizes, ``pose_est``, ``bbox_est``, ``score``, ``mug_handle``, ``segmentation``
+    of the perturbed mask, plus ``inst_id``).
 
     An ``out`` directory that already holds ``results_*.pkl`` files is refused (a later
     ``catre eval nocs`` would count them) unless ``overwrite``, which deletes those files first;
@@ -475,8 +460,8 @@ def perturb_dataset(
     """
     from tqdm import tqdm
 
-    from ..data import nocs
-    from ..data.results import ImageResult, write_init_json, write_results_pkl
+    from . import nocs
+    from .results import ImageResult, encode_rle, write_init_json, write_results_pkl
 
     if fmt not in ("results", "json"):
         raise ValueError(f"fmt must be 'results' or 'json', got {fmt!r}")
@@ -510,11 +495,14 @@ def perturb_dataset(
                 p.extra["init_json"] = {"inst_id": p.extra["gt_inst_id"]}
             inits[fid] = preds
             continue
+        # The profile's detection masks travel as compact RLEs, so every method reads the same ones.
+        rles = [encode_rle(p.mask) if p.mask is not None else None for p in preds]
         for p in preds:
-            p.mask = None  # results files carry no masks
+            p.mask = None
         res = ImageResult(gt=list(frame.objects), pred=preds, image_path=fid, frame_id=fid)
         ids = np.array([p.extra["gt_inst_id"] for p in preds], dtype=np.int32)
-        path = write_results_pkl(rep.out / results_name(fid), res, extra={PRED_INST_IDS_KEY: ids})
+        extra = {PRED_INST_IDS_KEY: ids, PRED_MASKS_RLE_KEY: rles}
+        path = write_results_pkl(rep.out / results_name(fid), res, extra=extra)
         rep.files.append(path)
     if fmt == "json":
         rep.files.append(write_init_json(rep.out, inits))

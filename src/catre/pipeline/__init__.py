@@ -1,0 +1,33 @@
+"""catre.pipeline: whole runs over data sets, each a plain function returning a typed report.
+
+- :func:`refine_dataset` (``catre refine``, ``catre baseline``): a NOCS-layout data set, any
+  method (:func:`make_refiner`: CATRE, ICP, none) on identical inputs.
+- :func:`refine_bop` / :func:`evaluate_bop` (``catre refine --format bop``, ``catre eval bop``).
+- :func:`track_sequences` (``catre track``).
+- :func:`run_demo` (``catre demo``).
+
+The command line (:mod:`catre.cli`) only parses arguments, calls one of these and prints.
+"""
+
+from .bop import BopEvalReport, evaluate_bop, parse_categories, refine_bop
+from .demo import DemoReport, run_demo
+from .refine import METHODS, FrameOutcome, RefineReport, make_refiner, refine_dataset, refine_inits
+from .track import TrackRunReport, sequences, track_sequences
+
+__all__ = [
+    "METHODS",
+    "BopEvalReport",
+    "DemoReport",
+    "FrameOutcome",
+    "RefineReport",
+    "TrackRunReport",
+    "evaluate_bop",
+    "make_refiner",
+    "parse_categories",
+    "refine_bop",
+    "refine_dataset",
+    "refine_inits",
+    "run_demo",
+    "sequences",
+    "track_sequences",
+]

@@ -1,0 +1,407 @@
+"""BOP data sets: refine the estimates of a BOP19 results CSV, and score a CSV with BOP19.
+
+:func:`refine_bop` (``catre refine --format bop``). Inputs: ``data`` a BOP split (``lmo/test``:
+``{scene_id:06d}/scene_camera.json, scene_gt.json, depth/, mask_visib/``), ``models`` the models
+directory (``models_info.json``, ``obj_{id:06d}.ply``), ``init`` a BOP19 CSV. Per image with init
+rows, all objects are refined in one batch:
+
+- each init row takes the visible gt mask (``mask_visib``) of an instance of its ``obj_id`` by the
+  rule of :mod:`catre.data.inits` (a row has no 2D box, so: the instance with the nearest box
+  centre; several rows may pick the same instance). A row without such a mask is not refined
+  and is reported;
+- the init moves from the model origin to the box centre with the model's box from
+  ``models_info`` as its size (:func:`catre.data.inits.read_bop_inits`), and the refined pose
+  moves back (the refined size is not part of a BOP pose; it is kept in ``refine_info.json``);
+- the prior is the object's own model (``prior="instance"``: points on its surface, normalised
+  into the unit box by the model box) or a bundled category prior (``prior="category"``, naming
+  every object's category with ``categories``, ``["1=mug", ...]``).
+
+Output (``out``): ``results.csv`` (BOP19: refined poses, the init's score, ``time`` = the image's
+observation + refinement seconds; rows of objects that were not refined keep the init pose
+exactly) and ``refine_info.json`` (settings, one entry per init row with ``ok`` / ``error``,
+counts). Images whose files are broken are reported, skipped and left out of ``results.csv``.
+
+:func:`evaluate_bop` (``catre eval bop``): the BOP19 protocol (AR of VSD, MSSD, MSPD) over every
+image of the split with gt (or the images / objects of a targets file); an object without an
+estimate is a miss. Broken inputs raise: an evaluation that silently drops ground truth would
+report a wrong number.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..refiner import FrameRefiner
+from .refine import RefineReport, refine_inits
+
+__all__ = ["BopEvalReport", "evaluate_bop", "parse_categories", "refine_bop"]
+
+
+def parse_categories(items: Sequence[str] | None, known_ids: Sequence[int]) -> dict[int, str]:
+    """``["1=mug", "5=can"]`` -> ``{1: "mug", 5: "can"}``.
+
+    Raises:
+        ValueError: a malformed item, an obj_id absent from ``known_ids`` (models_info), a name
+            that is not a bundled category, or an obj_id given twice.
+    """
+    from ..geometry.symmetry import CATEGORIES
+
+    out: dict[int, str] = {}
+    for item in items or []:
+        oid_s, sep, name = item.partition("=")
+        try:
+            oid = int(oid_s)
+        except ValueError:
+            oid = -1
+        if not sep or oid < 0 or not name:
+            raise ValueError(f"--category {item!r}: expected OBJ_ID=NAME, e.g. 1=mug")
+        if oid not in known_ids:
+            raise ValueError(f"--category {item!r}: obj_id {oid} is not in models_info ({sorted(known_ids)})")
+        if name not in CATEGORIES:
+            raise ValueError(f"--category {item!r}: unknown category {name!r}; expected one of {CATEGORIES}")
+        if oid in out and out[oid] != name:
+            raise ValueError(f"--category: obj_id {oid} is given twice ({out[oid]!r}, {name!r})")
+        out[oid] = name
+    return out
+
+
+def _instance_priors(
+    models_dir: Path, infos: Mapping[int, Any], obj_ids: set[int], n: int, seed: int
+) -> dict[int, np.ndarray]:
+    """``{obj_id: (n, 3) prior}`` from each object's own model (a mesh, or a point-cloud PLY)."""
+    from ..data.bop import bop_instance_prior, load_bop_prior_source
+
+    return {
+        oid: bop_instance_prior(
+            load_bop_prior_source(models_dir / f"obj_{oid:06d}.ply"), infos[oid], n, seed=seed
+        )
+        for oid in sorted(obj_ids)
+    }
+
+
+def refine_bop(
+    data: str | os.PathLike[str],
+    models: str | os.PathLike[str],
+    init: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    refiner: FrameRefiner,
+    *,
+    prior: Literal["instance", "category"] = "instance",
+    categories: Sequence[str] | None = None,
+    iters: int | None = None,
+    vis: int = 0,
+    progress: bool = True,
+) -> RefineReport:
+    """Refine the estimates of the BOP19 CSV ``init`` on the BOP split ``data`` (module doc).
+
+    Returns:
+        A :class:`~catre.pipeline.refine.RefineReport` (``unit="image"``, ``out`` the CSV).
+
+    Raises:
+        FileNotFoundError / ValueError: missing directories or files, a malformed CSV, obj_ids
+        without a models_info entry, ``prior="category"`` without a category for every object.
+    """
+    from tqdm import tqdm
+
+    from ..data.bop import (
+        box_to_model_translation,
+        list_bop_frames,
+        load_models_info,
+        read_bop_frame,
+        read_bop_scene,
+    )
+    from ..data.bop_results import BopEstimate, write_bop_results
+    from ..data.inits import read_bop_inits
+    from ..data.types import ReadReport
+    from ..viz.draw import save_annotated
+
+    if prior not in ("instance", "category"):
+        raise ValueError(f"prior must be 'instance' or 'category', got {prior!r}")
+    if vis < 0:
+        raise ValueError(f"vis must be >= 0, got {vis}")
+    iters = refiner._iters(iters)
+    split, models_dir = Path(data), Path(models)
+    if not split.is_dir():
+        raise FileNotFoundError(f"--data directory not found: {split}")
+    if not (models_dir / "models_info.json").is_file():
+        raise FileNotFoundError(f"--models {models_dir}: models_info.json not found there")
+    infos = load_models_info(models_dir / "models_info.json")
+    names = parse_categories(categories, list(infos))
+    frames, rows_in = read_bop_inits(init, infos, names)
+    obj_ids = {e.obj_id for e in rows_in}
+    if prior == "category":
+        missing = sorted(obj_ids - set(names))
+        if missing:
+            raise ValueError(
+                f"--prior category needs --category OBJ_ID=NAME for every object; missing obj_id(s) {missing}"
+            )
+    n_prior = refiner.n_prior or 1024
+    priors = (
+        _instance_priors(models_dir, infos, obj_ids, n_prior, refiner.seed) if prior == "instance" else None
+    )
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
+                       device=str(getattr(refiner, "device", "cpu")),
+                       precision=str(getattr(refiner, "precision", "fp32")))  # fmt: skip
+
+    scenes: dict[int, Any] = {}
+    read_report = ReadReport()
+    rows: dict[int, BopEstimate] = {}  # init row -> output row
+    objects: list[dict[str, Any]] = [{} for _ in rows_in]
+    tic_all = time.perf_counter()
+    for f in tqdm(frames, desc=f"catre refine ({refiner.name})", unit="image", disable=not progress):
+        scene_id, im_id = (int(x) for x in f.frame_id.split("/"))
+        try:
+            if scene_id not in scenes:
+                scenes[scene_id] = read_bop_scene(split / f"{scene_id:06d}")
+            frame = read_bop_frame(scenes[scene_id], im_id, infos, names=names, report=read_report)
+            pri = np.stack([priors[o.class_id] for o in f.objects]) if priors is not None else None
+            res = refine_inits(refiner, f, frame, iters, prior=pri)
+        except (ValueError, FileNotFoundError) as exc:
+            rep.broken[f.frame_id] = str(exc)
+            tqdm.write(f"skipped image {f.frame_id}: {exc}")
+            continue
+        rep.done += 1
+        rep.t_refine += res.seconds
+        rep.n_obj += int(sum(bool(s) for s in res.mask_source))
+        for j, o in enumerate(f.objects):
+            x = rows_in[o.index]
+            ok = bool(res.ok[j])
+            rep.n_failed += not ok
+            if ok:
+                R, t_box = res.final[0][j], res.final[1][j]
+                t = box_to_model_translation(R, t_box, infos[x.obj_id].center) * 1e3  # m -> mm
+                rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, R, t, res.seconds)
+            else:  # not refined: the init, bit for bit
+                rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
+            objects[o.index] = {
+                "init_row": o.index,
+                "scene_id": scene_id,
+                "im_id": im_id,
+                "obj_id": x.obj_id,
+                "score": x.score,
+                "gt_index": res.gt_ids[j],
+                "ok": ok,
+                "error": res.errors[j],
+                "reason": res.reasons[j],
+                "refined_size_m": [float(v) for v in res.final[2][j]] if ok else None,
+                "n_points": int(res.n_valid[j]),
+            }
+        if len(rep.vis) < vis:
+            try:
+                rep.vis.append(save_annotated(
+                    out_dir / "vis" / (f.frame_id.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
+                    gt=[(g.R, g.t, g.size) for g in frame.objects],
+                    init=[p for p, m in zip(zip(*res.init, strict=True), res.mask_source, strict=True) if m],
+                    refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
+                ))  # fmt: skip
+            except (ValueError, FileNotFoundError) as exc:
+                tqdm.write(f"no picture of image {f.frame_id}: {exc}")
+    rep.wall = time.perf_counter() - tic_all
+
+    write_bop_results(out_dir / "results.csv", [rows[i] for i in sorted(rows)])
+    n_failed_rows = sum(1 for o in objects if o and not o["ok"])
+    info = {
+        "format": "bop",
+        "method": refiner.name,
+        "data": str(split),
+        "models": str(models_dir),
+        "init": str(init),
+        "prior": prior,
+        "categories": {str(k): v for k, v in sorted(names.items())},
+        "iters": iters,
+        "n_obs": refiner.n_obs,
+        "n_prior": n_prior,
+        "precision": rep.precision,
+        "device": rep.device,
+        "seed": refiner.seed,
+        "note": "results.csv holds the refined poses (model origin, mm); rows with ok False were not "
+        "refined and keep the init pose; time = observation + refinement seconds of the image; rows "
+        "of broken images are not written",
+        "counts": {
+            "images": len(frames),
+            "images_refined": rep.done,
+            "images_broken": len(rep.broken),
+            "init_rows": len(rows_in),
+            "rows_written": len(rows),
+            "objects_refined": len(rows) - n_failed_rows,
+            "objects_not_refined": n_failed_rows,
+            "not_refined_reasons": dict(Counter(o["reason"] for o in objects if o and not o["ok"])),
+            "read_skips": dict(read_report.skipped),
+        },
+        "broken_images": rep.broken,
+        "objects": [o for o in objects if o],
+    }
+    (out_dir / "refine_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    rep.n_failed = n_failed_rows
+    try:
+        rep.n_without_init = max(len(list_bop_frames(split)) - len(frames), 0)
+    except (ValueError, FileNotFoundError):
+        rep.n_without_init = 0
+    return rep
+
+
+# ----------------------------------------------------------------------------- evaluation
+@dataclass
+class BopEvalReport:
+    """What :func:`evaluate_bop` measured.
+
+    Attributes:
+        summary: AR_MSSD, AR_MSPD, AR_VSD, AR (fractions in [0, 1], NaN where not computed),
+            counts, and ``per_object`` rows when asked for.
+        n_unused: estimates for images outside the evaluation (not used).
+    """
+
+    summary: dict[str, Any]
+    n_unused: int = 0
+    rows: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+
+
+def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[int, Any]:
+    """The evaluation's view of each needed object, in mm."""
+    from ..data.bop import load_bop_mesh, load_bop_model, load_models_info
+    from ..eval.bop import symmetry_transforms
+    from ..eval.bop_protocol import BopObjectModel
+
+    info_p = models_dir / "models_info.json"
+    infos = load_models_info(info_p)
+    missing = sorted(obj_ids - set(infos))
+    if missing:
+        raise ValueError(f"{info_p}: no entry for obj_id(s) {missing}, which have ground truth")
+    out = {}
+    for oid in sorted(obj_ids):
+        ply = models_dir / f"obj_{oid:06d}.ply"
+        mesh = load_bop_mesh(ply, unit_scale=1.0) if with_mesh else None  # the file is read once
+        info = infos[oid]
+        syms = symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous, unit_scale=1000.0)
+        out[oid] = BopObjectModel(
+            oid,
+            np.asarray(mesh.vertices) if mesh is not None else load_bop_model(ply, unit_scale=1.0),
+            syms,
+            infos[oid].diameter * 1000.0,
+            mesh,
+        )
+    return out
+
+
+def _image_width(scene_dir: Path, im_id: int) -> int:
+    from PIL import Image
+
+    for sub in ("depth", "rgb", "gray"):
+        for ext in (".png", ".jpg", ".tif"):
+            p = scene_dir / sub / f"{im_id:06d}{ext}"
+            if p.is_file():
+                with Image.open(p) as im:  # reads the header only
+                    return int(im.size[0])
+    raise FileNotFoundError(f"{scene_dir}: no depth/rgb image for image {im_id} (its width scales MSPD)")
+
+
+def evaluate_bop(
+    results: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    models: str | os.PathLike[str],
+    *,
+    errors: Sequence[str] = ("mssd", "mspd", "vsd"),
+    per_object: bool = False,
+    targets: str | os.PathLike[str] | None = None,
+    visib_min: float = 0.1,
+    vsd_delta: float = 15.0,
+    progress: bool = True,
+) -> BopEvalReport:
+    """Score the BOP19 CSV ``results`` on the split ``data`` with the models of ``models`` (mm).
+
+    Args:
+        errors: pose errors to compute (AR needs all three).
+        per_object: add one summary row per obj_id.
+        targets: a BOP targets JSON: evaluate only its image / object pairs, with their
+            ``inst_count``; without it every image with gt, gt instances with ``visib_fract >=
+            visib_min``.
+        vsd_delta: VSD visibility tolerance, mm (ITODD: 5).
+
+    Raises:
+        FileNotFoundError / ValueError: missing or malformed inputs, no gt to evaluate.
+    """
+    from tqdm import tqdm
+
+    from ..data.bop import list_bop_frames, read_bop_gt, read_bop_scene
+    from ..data.bop_results import group_by_image, read_bop_results, read_bop_targets
+    from ..data.depth import load_depth
+    from ..eval.bop_protocol import BOP_ERRORS, BopReport, evaluate_image
+
+    split, models_dir = Path(data), Path(models)
+    if not split.is_dir():
+        raise FileNotFoundError(f"--data directory not found: {split}")
+    if not models_dir.is_dir():
+        raise FileNotFoundError(f"--models directory not found: {models_dir}")
+    errs = tuple(e for e in BOP_ERRORS if e in errors)
+    ests = read_bop_results(results)
+    by_image = group_by_image(ests)
+    scenes: dict[int, Any] = {}
+
+    def scene(scene_id: int) -> Any:
+        if scene_id not in scenes:
+            scenes[scene_id] = read_bop_scene(split / f"{scene_id:06d}")
+        return scenes[scene_id]
+
+    # the images to evaluate; with a targets file, which objects and how many instances
+    todo: dict[tuple[int, int], dict[int, int] | None] = {}
+    if targets:
+        listed: dict[tuple[int, int], dict[int, int]] = {}
+        for tg in read_bop_targets(targets):
+            listed.setdefault((tg.scene_id, tg.im_id), {})[tg.obj_id] = tg.inst_count
+        todo.update(listed)
+    else:
+        for sd, im in list_bop_frames(split):
+            if scene(int(sd.name)).gt.get(im):
+                todo[(int(sd.name), im)] = None
+    if not todo:
+        raise ValueError(f"{split}: no image with ground truth to evaluate")
+    gts = {key: read_bop_gt(scene(key[0]), key[1]) for key in todo}
+    obj_ids = {g.obj_id for lst in gts.values() for g in lst}
+    objs = _bop_models(models_dir, obj_ids, "vsd" in errs)
+
+    per_image = []
+    for key, counts in tqdm(todo.items(), desc="catre eval bop", unit="image", disable=not progress):
+        sc, im = scene(key[0]), key[1]
+        gt = gts[key]
+        if counts is not None:
+            absent = sorted(set(counts) - {g.obj_id for g in gt})
+            if absent:
+                raise ValueError(f"{targets}: scene {key[0]} image {im} has no gt of obj_id {absent}")
+        if im not in sc.camera or "cam_K" not in sc.camera[im]:
+            raise ValueError(f"{sc.scene_dir / 'scene_camera.json'}: no cam_K for image {im}")
+        cam = sc.camera[im]
+        K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+        depth = None
+        if "vsd" in errs:
+            depth = load_depth(sc.scene_dir / "depth" / f"{im:06d}.png").astype(np.float64)
+            depth *= float(cam.get("depth_scale", 1.0))  # raw * depth_scale = mm
+        width = depth.shape[1] if depth is not None else _image_width(sc.scene_dir, im)
+        e = [ests[i] for i in by_image.get(key, [])]
+        per_image += evaluate_image(
+            key[0], im, [x.obj_id for x in e], [x.score for x in e],
+            np.array([x.R for x in e]).reshape(-1, 3, 3), np.array([x.t for x in e]).reshape(-1, 3),
+            [g.obj_id for g in gt], np.array([g.R for g in gt]).reshape(-1, 3, 3),
+            np.array([g.t for g in gt]).reshape(-1, 3), [g.visib_fract for g in gt], objs, K, width,
+            errors=errs, depth=depth, inst_counts=counts, visib_min=visib_min, vsd_delta=vsd_delta,
+        )  # fmt: skip
+    report = BopReport(per_image, errs)
+    if report.n_gt() == 0:
+        raise ValueError(f"{split}: no valid gt instance (visib_fract >= {visib_min}) to evaluate")
+    summary = report.summary(per_object=per_object)
+    unused = sum(len(v) for k, v in by_image.items() if k not in todo)
+    summary["n_estimates_outside_evaluated_images"] = unused
+    rows = [("all", summary)]
+    if per_object:
+        rows += [(f"obj {o}", s) for o, s in summary["per_object"].items()]
+    return BopEvalReport(summary, unused, rows)

@@ -1,0 +1,430 @@
+"""Refine the inits of a whole NOCS-layout data set with any method, and write results files.
+
+Inputs: a NOCS-layout ``data`` directory (``scene_k/XXXX_{depth,mask,meta,label}``) and init
+poses in any format :func:`catre.data.inits.read_inits` reads (a ``results_*.pkl`` directory from
+NOCS / SPD / DualPoseNet / ``catre perturb``, or the reference init JSON). All objects of a frame
+are refined in one batch; each object's mask follows the rule of :mod:`catre.data.inits` and its
+points are drawn with :func:`catre.data.inits.object_seed`, so CATRE, ICP and "no refinement"
+(:func:`make_refiner`) see exactly the same observations.
+
+Output (``out``): one ``results_*.pkl`` per frame that ``catre eval nocs`` and SPD's
+``compute_mAP`` read: ``pred_RTs`` / ``pred_scales`` hold the refined poses, every other key is
+copied (gt_*, pred_scores, pred_bboxes, pred_class_ids, ...), plus
+
+- ``pred_RTs_iter (K+1, n, 4, 4)`` / ``pred_scales_iter (K+1, n, 3)``: index 0 the initial pose,
+  then one entry per iteration (the layout :mod:`catre.eval.plots` reads);
+- ``refine_ok (n,)`` bool: False for objects that were *not* refined (no mask, empty mask, no
+  depth, too few points, diverged): they keep their initial pose everywhere; ``refine_errors``
+  (n strings, "" when refined) says why, ``refine_reasons`` (n strings) the reason's code;
+  ``refine_mask_source`` (n strings: ``own``, ``named``, ``box``, ``nearest`` or "") where each
+  mask came from; ``refine_info`` a dict of settings.
+
+Frames whose inputs are broken (missing or unreadable files, shapes that disagree) are reported
+and skipped, and counted; nothing is guessed.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..baselines import IcpRefiner, NoRefiner
+from ..data.inits import InitFrame, init_masks, mask_box, object_seed, output_name, poses_of, read_inits
+from ..data.observation import FailReason
+from ..data.types import Frame
+from ..model.catre import CATRE
+from ..refiner import FrameRefiner, FrameRefineResult, Refiner
+
+__all__ = [
+    "METHODS",
+    "FrameOutcome",
+    "RefineReport",
+    "make_refiner",
+    "refine_dataset",
+    "refine_inits",
+]
+
+Method = Literal["catre", "icp", "none"]
+METHODS: tuple[str, ...] = ("catre", "icp", "none")
+
+
+def make_refiner(
+    method: Method = "catre",
+    model: CATRE | None = None,
+    *,
+    device: str = "cpu",
+    precision: Literal["fp32", "bf16"] = "fp32",
+    seed: int = 0,
+    n_obs: int | None = None,
+    icp_method: str = "point",
+    icp_direction: str = "scene-to-prior",
+    icp_max_distance: float = 0.25,
+    icp_max_iter: int = 50,
+) -> FrameRefiner:
+    """The refiner of a method name.
+
+    Args:
+        method: ``"catre"`` (``model``, default the shipped weights), ``"icp"``
+            (:class:`~catre.baselines.IcpRefiner`) or ``"none"`` (the inits unchanged).
+        model: the CATRE network; for ``icp`` / ``none`` it only fixes N_o (the shipped model's
+            when None), so the baselines see CATRE's points.
+        n_obs: observed points per object, overriding the model's N_o (baselines only).
+        icp_*: the ICP options (:func:`catre.baselines.icp_refine`).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "catre":
+        if n_obs is not None:
+            raise ValueError("n_obs is the CATRE model's own; it can only be set for the baselines")
+        if model is None:
+            from ..model.pretrained import load_pretrained
+
+            model = load_pretrained()
+        return Refiner(model, device=device, precision=precision, seed=seed)
+    if n_obs is None:
+        if model is None:
+            from ..model.pretrained import load_pretrained
+
+            model = load_pretrained()
+        n_obs = model.config.n_obs
+    if method == "none":
+        return NoRefiner(n_obs=n_obs, seed=seed)
+    return IcpRefiner(
+        icp_method,  # type: ignore[arg-type]
+        direction=icp_direction,  # type: ignore[arg-type]
+        max_distance=icp_max_distance,
+        max_iter=icp_max_iter,
+        n_obs=n_obs,
+        seed=seed,
+    )
+
+
+@dataclass
+class FrameOutcome:
+    """One frame's refinement (:func:`refine_inits`).
+
+    Attributes:
+        init: ``(R (B, 3, 3), t (B, 3), s (B, 3))`` float64, the inits.
+        final: the same for the refined poses (bit-exact inits where ``ok`` is False).
+        history: ``[init, iteration 1, ...]`` poses, each as ``final``.
+        ok: (B,) bool; errors: B messages ("" when refined); reasons: B reason codes ("" when
+            refined); mask_source: B rules of :mod:`catre.data.inits` ("" = no mask);
+            gt_ids: the gt instance lending each mask (None for own / no mask).
+        n_valid: (B,) observed points before resampling; seconds: observation + refinement time.
+        result: the :class:`~catre.refiner.FrameRefineResult`, None for "no refinement".
+    """
+
+    init: tuple[np.ndarray, np.ndarray, np.ndarray]
+    final: tuple[np.ndarray, np.ndarray, np.ndarray]
+    history: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+    ok: np.ndarray
+    errors: list[str]
+    reasons: list[str]
+    mask_source: list[str]
+    gt_ids: list[int | None]
+    n_valid: np.ndarray
+    seconds: float
+    notes: list[str] = field(default_factory=list)
+    result: FrameRefineResult | None = None
+
+
+def refine_inits(
+    refiner: FrameRefiner,
+    inits: InitFrame,
+    frame: Frame | None,
+    iters: int | None = None,
+    prior: np.ndarray | None = None,
+    exclusive: bool = False,
+) -> FrameOutcome:
+    """Refine the inits of one frame: masks by the rule of :mod:`catre.data.inits`, observations
+    with per-object seeds, objects that fail kept at their init (bit for bit) and reported.
+
+    Args:
+        refiner: any :class:`~catre.refiner.FrameRefiner` (:func:`make_refiner`).
+        inits: the frame's inits; frame: its depth, masks and gt (may be None only for
+            :class:`~catre.baselines.NoRefiner`, which observes nothing).
+        prior: optional ``(B, M, 3)`` priors (default: the bundled prior of each category).
+        exclusive: a gt instance lends its mask to one init only.
+    """
+    objs = inits.objects
+    B = len(objs)
+    init = poses_of(objs)
+    if isinstance(refiner, NoRefiner):
+        src = [""] * B
+        gids: list[int | None] = [None] * B
+        notes: list[str] = []
+        if frame is not None:
+            _, how, gids, notes = init_masks(inits, frame, exclusive)
+            src = [h or "" for h in how]
+        return FrameOutcome(init, init, [init, init], np.ones(B, bool), [""] * B, [""] * B, src, gids,
+                            np.zeros(B, np.int64), 0.0, notes)  # fmt: skip
+    if frame is None:
+        raise ValueError(f"frame {inits.frame_id}: {refiner.name} needs the frame's depth and masks")
+    tic = time.perf_counter()
+    masks, how, gids, notes = init_masks(inits, frame, exclusive)
+    has = np.array([h is not None for h in how], dtype=bool)
+    sel = np.flatnonzero(has)
+    ok = np.zeros(B, dtype=bool)
+    errors = [f"no mask: the init carries none and no visible gt instance of class id {o.class_id} "
+              f"({o.category}) matches it" for o in objs]  # fmt: skip
+    reasons = [FailReason.NO_MASK.value] * B
+    n_valid = np.zeros(B, dtype=np.int64)
+    hist: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [init]
+    out = None
+    if len(sel):
+        out = refiner.refine_frame(
+            frame.depth,
+            frame.intrinsics,
+            masks[sel],
+            [objs[i].category for i in sel],
+            init[0][sel],
+            init[1][sel],
+            init[2][sel],
+            iters,
+            depth_scale=frame.depth_scale,
+            prior=None if prior is None else prior[sel],
+            object_seeds=[object_seed(refiner.seed, inits.frame_id, objs[i].index) for i in sel],
+        )
+        ok[sel] = out.ok
+        for k, i in enumerate(sel):
+            errors[i] = "" if out.ok[k] else str(out.errors[k])
+            reasons[i] = "" if out.ok[k] else _reason(out, k)
+        n_valid[sel] = out.n_valid
+        for Rk, tk, sk in out.history:
+            step = tuple(a.copy() for a in init)
+            keep = sel[out.ok]
+            good = np.flatnonzero(out.ok)
+            step[0][keep], step[1][keep], step[2][keep] = Rk[good], tk[good], sk[good]
+            hist.append(step)  # type: ignore[arg-type]
+    else:
+        hist.append(init)
+    seconds = time.perf_counter() - tic
+    return FrameOutcome(init, hist[-1], hist, ok, errors, reasons, [h or "" for h in how], gids, n_valid,
+                        seconds, notes, out)  # fmt: skip
+
+
+def _reason(out: FrameRefineResult, k: int) -> str:
+    r = out.reasons[k] if out.reasons else None
+    return "" if r is None else r.value
+
+
+@dataclass
+class RefineReport:
+    """What one :func:`refine_dataset` / :func:`catre.pipeline.refine_bop` run did.
+
+    Attributes:
+        method: the refiner's name; unit: what a row of the data is (``"frame"`` / ``"image"``).
+        out: the output directory (BOP: its ``results.csv``); source: the data set.
+        n_obj: objects handed to the refiner; n_failed: of those, not refined (kept at init).
+        done: frames written; broken: ``{frame id: why}`` frames skipped; n_without_init: data
+            frames the init does not cover.
+        t_refine: observation + refinement seconds; wall: the whole run's seconds.
+        iters, device, precision: the settings used.
+        notes: distinct notes (e.g. inits naming instances the frame does not have).
+    """
+
+    method: str
+    unit: str
+    out: Path
+    source: Path
+    n_obj: int = 0
+    n_failed: int = 0
+    done: int = 0
+    broken: dict[str, str] = field(default_factory=dict)
+    n_without_init: int = 0
+    t_refine: float = 0.0
+    wall: float = 0.0
+    iters: int = 0
+    device: str = "cpu"
+    precision: str = "fp32"
+    notes: list[str] = field(default_factory=list)
+    vis: list[Path] = field(default_factory=list)
+
+    @property
+    def objects_per_s(self) -> float:
+        """Objects per second of observation + refinement (nan when nothing was timed)."""
+        return self.n_obj / self.t_refine if self.t_refine > 0 else float("nan")
+
+
+def _precision(refiner: FrameRefiner) -> str:
+    return str(getattr(refiner, "precision", "fp32"))
+
+
+def _device(refiner: FrameRefiner) -> str:
+    return str(getattr(refiner, "device", "cpu"))
+
+
+def _iteration_arrays(
+    result: Any, history: Sequence[tuple[np.ndarray, ...]]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``pred_RTs_iter (K, n, 4, 4)``, ``pred_scales_iter (K, n, 3)`` for the K poses of
+    ``history`` (each ``(R (n,3,3), t (n,3), s (n,3))``), written exactly as ``pred_RTs`` would be."""
+    from ..data.results import result_to_dict
+
+    n = len(result.pred)
+    RTs, scales = np.zeros((len(history), n, 4, 4)), np.zeros((len(history), n, 3))
+    for k, (R, t, s) in enumerate(history):
+        r = copy.copy(result)
+        r.pred = [_with_pose(o, R[i], t[i], s[i]) for i, o in enumerate(result.pred)]
+        d = result_to_dict(r)
+        RTs[k], scales[k] = d["pred_RTs"], d["pred_scales"]
+    return RTs, scales
+
+
+def _with_pose(obj: Any, R: np.ndarray, t: np.ndarray, s: np.ndarray) -> Any:
+    """A copy of ``obj`` with a new pose; the unchanged init (same values) stays bit-exact."""
+    o = copy.copy(obj)
+    if not (np.array_equal(R, obj.R) and np.array_equal(t, obj.t) and np.array_equal(s, obj.size)):
+        o.R, o.t, o.size = (np.asarray(v, np.float64) for v in (R, t, s))
+    return o
+
+
+def _output_result(inits: InitFrame, frame: Frame | None) -> tuple[Any, list[str]]:
+    """The :class:`ImageResult` to write (the source's, or one built from the JSON init and the
+    frame's gt) with every prediction given a score and a box; notes on what was filled in."""
+    from ..data.results import ImageResult
+    from ..data.types import ObjectAnnotation
+
+    notes: list[str] = []
+    if inits.result is not None:
+        result = copy.copy(inits.result)
+        preds = [copy.copy(o) for o in result.pred]
+    else:
+        if frame is None:
+            raise ValueError(f"frame {inits.frame_id}: a JSON init needs --data for the ground truth")
+        result = ImageResult(
+            gt=list(frame.objects), pred=[], image_path=frame.frame_id, frame_id=frame.frame_id
+        )
+        preds = [
+            ObjectAnnotation(inst_id=i, category=o.category, class_id=o.class_id, R=o.R, t=o.t, size=o.s,
+                             handle_visible=o.handle_visible, bbox=o.box, score=o.score)
+            for i, o in enumerate(inits.objects)
+        ]  # fmt: skip
+    for o, rec in zip(preds, inits.objects, strict=True):
+        if o.score is None:  # the JSON's score is optional, SPD's results need one
+            o.score = 1.0
+            notes.append("score absent from the init: set to 1.0")
+        if o.bbox is None:
+            o.bbox = (rec.mask is not None and mask_box(rec.mask)) or (0, 0, 0, 0)
+        o.mask = None  # results files carry no masks
+    result.pred = preds
+    return result, notes
+
+
+def refine_dataset(
+    data: str | os.PathLike[str] | None,
+    init: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    refiner: FrameRefiner,
+    *,
+    iters: int | None = None,
+    vis: int = 0,
+    progress: bool = True,
+) -> RefineReport:
+    """Refine every frame of ``init`` on the NOCS-layout ``data`` and write ``results_*.pkl``.
+
+    Args:
+        data: the data set root (depth, masks, labels); may be None only for a results-format
+            init with :class:`~catre.baselines.NoRefiner` (nothing to observe).
+        init: results directory / pickle, or the reference init JSON.
+        out: output directory (created).
+        refiner: :func:`make_refiner`'s (CATRE, ICP, none).
+        iters: iterations (default: the refiner's).
+        vis: save this many annotated frames in ``out/vis``.
+
+    Returns:
+        A :class:`RefineReport`. Broken frames are reported there, not raised.
+
+    Raises:
+        FileNotFoundError / ValueError: ``data`` or ``init`` missing or unreadable as a whole.
+    """
+    from tqdm import tqdm
+
+    from ..data.nocs import list_frames, read_frame
+    from ..data.results import write_results_pkl
+    from ..viz.draw import save_annotated
+
+    if vis < 0:
+        raise ValueError(f"vis must be >= 0, got {vis}")
+    iters = refiner._iters(iters)
+    root = Path(data) if data is not None else None
+    if root is not None and not root.is_dir():
+        raise FileNotFoundError(f"data directory not found: {root}")
+    frames = read_inits(init)
+    if not frames:
+        raise ValueError(f"init {init} holds no frames")
+    none = isinstance(refiner, NoRefiner)
+    if root is None and not (none and all(f.result is not None for f in frames)):
+        raise ValueError(f"{refiner.name} needs data (the frames' depth and masks; a JSON init's gt)")
+    names = [output_name(f) for f in frames]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{init}: several results name the same frame; output names would clash")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
+                       device=_device(refiner), precision=_precision(refiner))  # fmt: skip
+    info = {
+        "method": refiner.name,
+        "iters": iters,
+        "n_obs": refiner.n_obs,
+        "precision": rep.precision,
+        "seed": refiner.seed,
+        "init": str(init),
+        "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
+        "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
+        "[k] the pose after iteration k",
+    }
+    notes: set[str] = set()
+    tic_all = time.perf_counter()
+    for f, name in tqdm(list(zip(frames, names, strict=True)), desc=f"catre refine ({refiner.name})",
+                        unit="frame", disable=not progress):  # fmt: skip
+        try:
+            frame = read_frame(root, f.frame_id) if root is not None else None
+            result, fnotes = _output_result(f, frame)
+            res = refine_inits(refiner, f, frame, iters)
+            preds = result.pred
+            RTs, scales = _iteration_arrays(result, res.history)
+            final = res.final
+            result.pred = [_with_pose(o, final[0][i], final[1][i], final[2][i]) for i, o in enumerate(preds)]
+            extra = {
+                "pred_RTs_iter": RTs,
+                "pred_scales_iter": scales,
+                "refine_ok": res.ok.copy(),
+                "refine_errors": res.errors,
+                "refine_reasons": res.reasons,
+                "refine_mask_source": res.mask_source,
+                "refine_info": {**info, "notes": sorted(set(fnotes))},
+            }
+            write_results_pkl(out_dir / name, result, extra)
+        except (ValueError, FileNotFoundError) as exc:
+            rep.broken[f.frame_id] = str(exc)
+            tqdm.write(f"skipped frame {f.frame_id}: {exc}")
+            continue
+        notes.update(fnotes)
+        notes.update(res.notes)
+        rep.done += 1
+        rep.t_refine += res.seconds
+        if not none:
+            rep.n_obj += len(res.ok)
+            rep.n_failed += int((~res.ok).sum())
+        if len(rep.vis) < vis and frame is not None:
+            rep.vis.append(save_annotated(
+                out_dir / "vis" / (f.frame_id.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
+                gt=[(o.R, o.t, o.size) for o in frame.objects], init=list(zip(*res.init, strict=True)),
+                refined=[p for p, k in zip(zip(*final, strict=True), res.ok, strict=True) if k],
+            ))  # fmt: skip
+    rep.wall = time.perf_counter() - tic_all
+    rep.notes = sorted(notes)
+    if root is not None:
+        try:
+            rep.n_without_init = max(len(list_frames(root)) - rep.done - len(rep.broken), 0)
+        except (ValueError, FileNotFoundError):
+            rep.n_without_init = 0
+    return rep

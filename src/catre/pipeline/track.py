@@ -1,0 +1,295 @@
+"""Track every object through NOCS-layout sequences and measure tracking (``catre track``).
+
+``data`` is a NOCS-layout root (each ``scene_k`` one sequence, frames ``XXXX`` in order, as
+``catre synth --sequence`` writes them) or one scene directory. Objects are keyed by their instance
+id within a scene. Following CAPTRA / CATRE, a track starts from its ground truth perturbed with
+CAPTRA's jitter (:data:`catre.track.CAPTRA_JITTER`; ``jitter="none"`` for the exact ground
+truth), and is re-initialised the same way when frames are not consecutive or the object was lost
+(see :class:`catre.Tracker`); re-initialisations are counted.
+
+``init`` replaces the ground truth by user-supplied initial poses, in any format
+:func:`catre.data.inits.read_inits` reads, used as given (no jitter). Each entry is given to a
+labelled object by the rule of :mod:`catre.data.inits` (exclusive: one entry per object). A track
+starts at the first frame where its object has an entry; an object without any entry is not
+tracked (listed in the report). After a loss (or a skipped frame) the object is re-initialised
+from the file's entry for that frame when there is one; otherwise it stays lost (no prediction is
+written for it) until a frame that has one.
+
+Output (``out``): one ``results_*.pkl`` per frame in the NOCS/SPD format (gt from the labels,
+predictions = the tracked poses of the labelled objects, ``pred_scores`` 1, ``pred_bboxes`` the
+gt boxes, ``pred_RTs_iter`` / ``pred_scales_iter`` with index 0 = the frame's init), plus
+``track_inst_ids``, ``track_status`` and ``track_reinit`` per prediction and ``gt_inst_ids`` (the
+labelled instance id of each gt entry); and ``tracking_metrics.json``. The metrics pair
+predictions with gt objects through :func:`catre.eval.tracking.pair_tracking_results` on exactly
+what is written, so ``catre eval tracking OUT`` reproduces them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ..refiner import Refiner
+
+__all__ = ["TrackRunReport", "sequences", "track_sequences"]
+
+_META = re.compile(r"^(\d+)_meta\.txt$")
+
+
+def sequences(data: str | os.PathLike[str]) -> tuple[Path, dict[str, list[str]]]:
+    """``(root, {scene: [frame ids in order]})`` of a NOCS-layout root or of one scene directory.
+
+    Raises:
+        FileNotFoundError: ``data`` is not a directory or holds no frames.
+    """
+    from ..data.nocs import list_frames
+
+    d = Path(data)
+    if not d.is_dir():
+        raise FileNotFoundError(f"--data directory not found: {d}")
+    if any(_META.match(f.name) for f in d.iterdir()):  # one scene directory
+        root = d.parent
+        ids = sorted(f"{d.name}/{m.group(1)}" for f in d.iterdir() if (m := _META.match(f.name)))
+    else:
+        root, ids = d, list_frames(d)
+    seqs: dict[str, list[str]] = {}
+    for fid in ids:
+        seqs.setdefault(fid.rpartition("/")[0], []).append(fid)
+    for scene in seqs:
+        seqs[scene].sort(key=lambda f: int(f.rpartition("/")[2]))
+    if not seqs:
+        raise FileNotFoundError(f"no frames (*_meta.txt) under {d}")
+    return root, seqs
+
+
+def _jitter_rng(seed: int, scene: str, inst: int, frame: int) -> np.random.Generator:
+    # crc32, not hash(): the same seed must give the same jitter in every process
+    return np.random.default_rng([seed, zlib.crc32(scene.encode()), inst, frame])
+
+
+def _iter_arrays(ups: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    from ..geometry.transforms import srt_from_pose
+
+    n = len(ups)
+    k = max((len(u.history) for u in ups), default=0) + 1
+    RTs, scales = np.zeros((k, n, 4, 4)), np.zeros((k, n, 3))
+    for i, u in enumerate(ups):
+        poses = [u.init, *u.history]
+        poses += [poses[-1]] * (k - len(poses))  # lost objects: the init at every iteration
+        for j, (R, t, s) in enumerate(poses):
+            RTs[j, i], scales[j, i] = srt_from_pose(R, t, s)
+    return RTs, scales
+
+
+@dataclass
+class TrackRunReport:
+    """What :func:`track_sequences` did and measured.
+
+    Attributes:
+        out: the output directory; sequences / frames / updates / reinits / lost: counts.
+        seconds: time spent in :meth:`catre.Tracker.step` (observation + refinement).
+        metrics: the :class:`~catre.eval.tracking.TrackingReport` (None when nothing was tracked).
+        summary: what ``tracking_metrics.json`` holds.
+        broken: ``{frame id: why}`` skipped frames; init_not_in_data: frames of ``init`` that
+        ``data`` lacks; unmatched: init entries given to no object; untracked: per scene the
+        objects never initialised; no_init_updates: object-frames that needed an init the file
+        does not give.
+    """
+
+    out: Path
+    sequences: int = 0
+    frames: int = 0
+    updates: int = 0
+    reinits: int = 0
+    lost: int = 0
+    seconds: float = 0.0
+    metrics: Any = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    broken: dict[str, str] = field(default_factory=dict)
+    init_not_in_data: list[str] = field(default_factory=list)
+    unmatched: list[str] = field(default_factory=list)
+    untracked: dict[str, list[int]] = field(default_factory=dict)
+    no_init_updates: int = 0
+    vis: list[Path] = field(default_factory=list)
+
+    @property
+    def hz(self) -> float:
+        """Frames per second of tracking (nan when nothing was timed)."""
+        return self.frames / self.seconds if self.seconds > 0 else float("nan")
+
+    @property
+    def updates_per_s(self) -> float:
+        """Object updates per second (nan when nothing was timed)."""
+        return self.updates / self.seconds if self.seconds > 0 else float("nan")
+
+
+def track_sequences(
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    refiner: Refiner,
+    *,
+    init: str | os.PathLike[str] | None = None,
+    jitter: Literal["captra", "none"] = "captra",
+    iters: int | None = None,
+    seed: int = 0,
+    max_step: float = 0.1,
+    min_points: int = 32,
+    vis: int = 0,
+    progress: bool = True,
+) -> TrackRunReport:
+    """Track every labelled object of the sequences under ``data`` (module doc).
+
+    Args:
+        refiner: the :class:`~catre.Refiner` that updates each frame.
+        init: an init file instead of the (jittered) ground truth; ``jitter`` must then be
+            ``"captra"`` (its default) and is not used.
+        seed: seed of the init jitter.
+        max_step: per-frame motion (m) beyond which a pose diverged (the object is lost).
+        min_points: fewer observed points and the object is lost.
+        vis: save the first ``vis`` frames annotated in ``out/vis``.
+
+    Raises:
+        FileNotFoundError / ValueError: no frames, an unreadable init file, or an init file
+        none of whose frames is in ``data``.
+    """
+    from tqdm import tqdm
+
+    from ..data.inits import assign_gt, frame_key, read_inits, results_name
+    from ..data.io import atomic_write_text
+    from ..data.nocs import read_frame
+    from ..data.results import ImageResult, result_to_dict, write_results_pkl
+    from ..data.types import ObjectAnnotation
+    from ..eval.tracking import pair_tracking_results
+    from ..track import CAPTRA_JITTER, Tracker, jitter_pose
+    from ..viz.draw import save_annotated
+
+    if jitter not in ("captra", "none"):
+        raise ValueError(f"jitter must be 'captra' or 'none', got {jitter!r}")
+    if vis < 0:
+        raise ValueError(f"vis must be >= 0, got {vis}")
+    iters = refiner._iters(iters)
+    root, seqs = sequences(data)
+    rep = TrackRunReport(Path(out), sequences=len(seqs))
+    by_key = None
+    if init is not None:
+        init_frames = read_inits(init)
+        by_key = {frame_key(f.frame_id): f for f in init_frames}
+        in_data = {frame_key(f) for fids in seqs.values() for f in fids}
+        rep.init_not_in_data = [f.frame_id for f in init_frames if frame_key(f.frame_id) not in in_data]
+        if len(rep.init_not_in_data) == len(init_frames):
+            raise ValueError(f"--init {init}: none of its {len(init_frames)} frame(s) is in --data {data}")
+    rep.out.mkdir(parents=True, exist_ok=True)
+
+    written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
+    bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
+    for scene, fids in seqs.items():
+        tracker = Tracker(refiner, iters, min_points=min_points, max_step=max_step)
+        seen: set[int] = set()
+        started: set[int] = set()
+        for fid in fids:
+            bar.update()
+            frame_no = int(fid.rpartition("/")[2])
+            try:
+                frame = read_frame(root, fid)
+            except (ValueError, FileNotFoundError) as exc:
+                rep.broken[fid] = str(exc)  # the next frame is then not consecutive: re-initialised
+                tqdm.write(f"skipped frame {fid}: {exc}")
+                continue
+            masks = {o.inst_id: frame.mask == o.inst_id for o in frame.objects}
+            cats = {o.inst_id: o.category for o in frame.objects}
+            if by_key is not None:
+                # the file's entries of this frame; the tracker uses them only for objects that
+                # need an init, and reports the others of those as "no_init" (not tracked here)
+                entry = by_key.get(frame_key(fid))
+                objs = entry.objects if entry is not None else []
+                ids, _, notes = assign_gt(objs, frame.objects, exclusive=True, skip_own_masks=False)
+                inits = {g: (o.R, o.t, o.s) for o, g in zip(objs, ids, strict=True) if g is not None}
+                rep.unmatched += [f"{fid}: {n}" for n in notes]
+                rep.unmatched += [
+                    f"{fid}: {o.source} ({o.category}): no labelled {o.category} left"
+                    for o, g in zip(objs, ids, strict=True)
+                    if g is None and o.gt_inst_id is None
+                ]
+            else:
+                # new, lost or non-consecutive objects start again from their (jittered) ground truth
+                inits = {
+                    o.inst_id: (o.R, o.t, o.size)
+                    if jitter == "none"
+                    else jitter_pose(
+                        o.R, o.t, o.size, CAPTRA_JITTER, _jitter_rng(seed, scene, o.inst_id, frame_no)
+                    )
+                    for o in frame.objects
+                    if tracker.needs_init(o.inst_id, frame_no)
+                }  # fmt: skip
+            tic = time.perf_counter()
+            ups = tracker.step(frame_no, frame.depth, frame.intrinsics, masks, cats, inits, frame.depth_scale)
+            rep.seconds += time.perf_counter() - tic
+            rep.frames += 1
+            seen.update(masks)
+            started.update(k for k, u in ups.items() if u.R is not None)
+            rep.no_init_updates += sum(u.status == "no_init" for u in ups.values())
+            have = [o for o in frame.objects if ups[o.inst_id].R is not None]
+            u_have = [ups[o.inst_id] for o in have]
+            rep.updates += len(u_have)
+            rep.reinits += sum(u.reinit for u in u_have)
+            rep.lost += sum(u.status == "lost" for u in u_have)
+            preds = [
+                ObjectAnnotation(
+                    inst_id=j, category=o.category, class_id=o.class_id, R=u.R, t=u.t, size=u.s,
+                    handle_visible=o.handle_visible, bbox=o.bbox or (0, 0, 0, 0), score=1.0,
+                )
+                for j, (o, u) in enumerate(zip(have, u_have, strict=True))
+            ]  # fmt: skip
+            res = ImageResult(gt=list(frame.objects), pred=preds, image_path=fid, frame_id=fid)
+            RTs, scales = _iter_arrays(u_have)
+            ids_ = {
+                "track_inst_ids": np.array([o.inst_id for o in have], dtype=np.int32),
+                "gt_inst_ids": np.array([o.inst_id for o in frame.objects], dtype=np.int32),
+                "track_status": [u.status for u in u_have],
+            }
+            extra = {
+                "pred_RTs_iter": RTs,
+                "pred_scales_iter": scales,
+                **ids_,
+                "track_reinit": np.array([u.reinit for u in u_have], dtype=bool),
+                "track_messages": [u.message or "" for u in u_have],
+            }
+            write_results_pkl(rep.out / results_name(fid), res, extra)
+            written.append(result_to_dict(res, ids_))  # the same arrays as the file, less the bulk
+            if len(rep.vis) < vis:
+                rep.vis.append(save_annotated(
+                    rep.out / "vis" / (fid.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
+                    gt=[(o.R, o.t, o.size) for o in have], init=[u.init for u in u_have],
+                    refined=[(u.R, u.t, u.s) for u in u_have],
+                ))  # fmt: skip
+        if seen - started:
+            rep.untracked[scene] = sorted(seen - started)
+    bar.close()
+    if not rep.updates:
+        return rep
+    # the same pairing as `catre eval tracking` on the written files: one implementation
+    rep.metrics = pair_tracking_results(written).evaluate()
+    rep.summary = {
+        **rep.metrics.summary(),
+        "hz": rep.hz,
+        "object_updates_per_s": rep.updates_per_s,
+        "frames": rep.frames,
+        "reinits": rep.reinits,
+        "lost": rep.lost,
+        "broken_frames": rep.broken,
+        "init": str(init) if init is not None else f"ground truth, jitter {jitter}",
+        "init_frames_not_in_data": rep.init_not_in_data,
+        "init_entries_unmatched": rep.unmatched,
+        "untracked_objects": rep.untracked,
+        "no_init_updates": rep.no_init_updates,
+    }
+    atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
+    return rep
