@@ -22,6 +22,7 @@ from catre.eval.pose import (
     add_accuracy,
     adds,
     auc_add,
+    pose_accuracy,
     pose_errors,
     rotation_error_deg,
     translation_error_cm,
@@ -86,6 +87,21 @@ def test_add_accuracy_and_auc_on_known_errors():
     assert auc_add(np.full(10, 0.03), steps=100001) == pytest.approx(0.7, abs=1e-4)
     with pytest.raises(ValueError):
         auc_add([])
+
+
+def test_pose_accuracy_counts_objects_within_both_thresholds():
+    r = np.array([1.0, 5.0, 5.0, 9.0, 12.0, np.nan])
+    t = np.array([1.0, 2.0, 2.5, 4.0, 1.0, 1.0])
+    assert pose_accuracy(r, t, 5, 2) == pytest.approx(100 * 2 / 6)  # thresholds are inclusive
+    assert pose_accuracy(r, t, 5, 5) == pytest.approx(100 * 3 / 6)
+    assert pose_accuracy(r, t, 10, 5) == pytest.approx(100 * 4 / 6)  # NaN is a failure
+    assert pose_accuracy(np.float32(r), np.float32(t), 180, 100) == pytest.approx(100 * 5 / 6)
+    with pytest.raises(ValueError, match="rot_err_deg"):
+        pose_accuracy([], [], 5, 2)
+    with pytest.raises(ValueError, match="same shape"):
+        pose_accuracy(r, t[:3], 5, 2)
+    with pytest.raises(ValueError, match="cm"):
+        pose_accuracy(r, t, 5, -1)
 
 
 # ----------------------------------------------------------------------------- BOP

@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from catre.eval.speed import format_table, run_benchmark
+    from catre.bench import format_table, run_benchmark
 
     from .common import load_model
 

@@ -21,6 +21,7 @@ __all__ = [
     "add_accuracy",
     "adds",
     "auc_add",
+    "pose_accuracy",
     "pose_errors",
     "rotation_error_deg",
     "translation_error_cm",
@@ -45,6 +46,25 @@ def translation_error_cm(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     check_trailing_shape(t_est, "t_est", (3,))
     check_trailing_shape(t_gt, "t_gt", (3,))
     return 100.0 * np.linalg.norm(t_est - t_gt, axis=-1)
+
+
+def pose_accuracy(rot_err_deg: np.ndarray, trans_err_cm: np.ndarray, deg: float, cm: float) -> float:
+    """Percentage of objects within ``deg`` degrees and ``cm`` cm (both inclusive), e.g. 5°2cm.
+
+    ``rot_err_deg, trans_err_cm: (N,)`` (or any equal shapes) per-object errors; NaN counts as a
+    failure. Empty input or negative thresholds raise ValueError.
+    """
+    r = np.asarray(rot_err_deg, dtype=np.float64)
+    t = np.asarray(trans_err_cm, dtype=np.float64)
+    if r.shape != t.shape:
+        raise ValueError(f"rot_err_deg {r.shape} and trans_err_cm {t.shape} must have the same shape")
+    if r.size == 0:
+        raise ValueError("rot_err_deg must not be empty")
+    if not deg >= 0:
+        raise ValueError(f"deg must be >= 0, got {deg}")
+    if not cm >= 0:
+        raise ValueError(f"cm must be >= 0, got {cm}")
+    return 100.0 * float(np.mean((r <= deg) & (t <= cm)))
 
 
 @dataclass

@@ -30,8 +30,6 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
-from ..geometry.rotations import geodesic_angle_torch
-from ..geometry.symmetry import symmetric_angle_torch
 from ..model.catre import CATRE, Pose
 from ..model.checkpoint import TRAIN_STATE_FORMAT, atomic_save, load_checkpoint, read_torch_file
 from ..model.config import get_config
@@ -165,7 +163,9 @@ def validate(net: CATRE, loader: DataLoader, iters: int, device: torch.device, b
     symmetry-aware), ``t_err`` (cm), ``s_err`` (cm), ``5deg2cm``, ``5deg5cm``, ``10deg5cm`` and
     ``iou75`` (percent, the corrected NOCS 3D IoU), and ``n_objects``.
     """
+    # The metrics are catre.eval's, so validation and `catre eval` define them once.
     from ..eval.nocs import iou_3d_nocs
+    from ..eval.pose import pose_accuracy, rotation_error_deg, translation_error_cm
 
     net.eval()
     rows: list[list[np.ndarray]] = [[] for _ in range(iters + 1)]
@@ -175,21 +175,20 @@ def validate(net: CATRE, loader: DataLoader, iters: int, device: torch.device, b
         pose = Pose(batch["R_init"], batch["t_init"], batch["size_init"])
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             poses = [pose, *net.iterate(batch["points"], batch["prior"], pose, iters=iters)]
-        sym = batch["symmetric"].bool()
+        R_gt, t_gt, s_gt = (batch[key].float().cpu().numpy() for key in ("R", "t", "size"))
+        sym = batch["symmetric"].bool().cpu().numpy()
         for k, p in enumerate(poses):
-            R, t, s = (x.float() for x in p)
-            r_err = _rotation_error_deg(R, batch["R"], sym)
-            t_err = (t - batch["t"]).norm(dim=1) * 100
-            s_err = (s - batch["size"]).norm(dim=1) * 100
+            R, t, s = (x.float().cpu().numpy() for x in p)
+            r_err = rotation_error_deg(R, R_gt, sym)
+            t_err = translation_error_cm(t, t_gt)
+            s_err = translation_error_cm(s, s_gt)  # the same Euclidean cm distance, of the box sides
             ious = []
             for i in range(len(R)):
                 RT_p, RT_g = np.eye(4), np.eye(4)
-                RT_p[:3, :3], RT_p[:3, 3] = R[i].cpu().numpy(), t[i].cpu().numpy()
-                RT_g[:3, :3], RT_g[:3, 3] = batch["R"][i].cpu().numpy(), batch["t"][i].cpu().numpy()
-                ious.append(iou_3d_nocs(RT_p, RT_g, s[i].cpu().numpy(), batch["size"][i].cpu().numpy(),
-                                        bool(sym[i])))  # fmt: skip
-            rows[k].append(np.stack([r_err.cpu().numpy(), t_err.cpu().numpy(), s_err.cpu().numpy(),
-                                     np.asarray(ious)], 1))  # fmt: skip
+                RT_p[:3, :3], RT_p[:3, 3] = R[i], t[i]
+                RT_g[:3, :3], RT_g[:3, 3] = R_gt[i], t_gt[i]
+                ious.append(iou_3d_nocs(RT_p, RT_g, s[i], s_gt[i], bool(sym[i])))
+            rows[k].append(np.stack([r_err, t_err, s_err, np.asarray(ious)], 1))
         seen += len(batch["t"])
         if max_objects and seen >= max_objects:
             break
@@ -200,19 +199,13 @@ def validate(net: CATRE, loader: DataLoader, iters: int, device: torch.device, b
         out.update({
             f"R_err/iter{k}": float(np.mean(r)), f"t_err/iter{k}": float(np.mean(t)),
             f"s_err/iter{k}": float(np.mean(s)),
-            f"5deg2cm/iter{k}": 100 * float(np.mean((r <= 5) & (t <= 2))),
-            f"5deg5cm/iter{k}": 100 * float(np.mean((r <= 5) & (t <= 5))),
-            f"10deg5cm/iter{k}": 100 * float(np.mean((r <= 10) & (t <= 5))),
+            f"5deg2cm/iter{k}": pose_accuracy(r, t, 5, 2),
+            f"5deg5cm/iter{k}": pose_accuracy(r, t, 5, 5),
+            f"10deg5cm/iter{k}": pose_accuracy(r, t, 10, 5),
             f"iou75/iter{k}": 100 * float(np.mean(iou > 0.75)),
         })  # fmt: skip
     net.train()
     return out
-
-
-def _rotation_error_deg(R: torch.Tensor, R_gt: torch.Tensor, symmetric: torch.Tensor) -> torch.Tensor:
-    """Per-object rotation error (degrees): y-axis angle for y-symmetric objects. ``R: (B, 3, 3)``."""
-    err = torch.where(symmetric, symmetric_angle_torch(R, R_gt), geodesic_angle_torch(R, R_gt))
-    return torch.rad2deg(err)
 
 
 # ----------------------------------------------------------------------------- the trainer
@@ -424,10 +417,13 @@ class Trainer:
             return
         for k, v in metrics.items():
             writer.add_scalar(f"train/{k}", v, step)
-        sym = batch["symmetric"].bool()
+        from ..eval.pose import rotation_error_deg
+
+        sym = batch["symmetric"].bool().cpu().numpy()
+        R_gt = batch["R"].float().cpu().numpy()
         for k, p in enumerate(aux["poses"]):
             R, t, s = (x.float() for x in p)
-            r = _rotation_error_deg(R, batch["R"], sym)
+            r = rotation_error_deg(R.cpu().numpy(), R_gt, sym)
             writer.add_scalar(f"train_err/R_deg_iter{k + 1}", float(r.mean()), step)
             writer.add_scalar(
                 f"train_err/t_cm_iter{k + 1}", float((t - batch["t"]).norm(dim=1).mean() * 100), step

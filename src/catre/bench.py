@@ -1,8 +1,11 @@
 """Speed benchmark of refinement and training (``catre bench``).
 
-Every configuration is timed in a fresh ``spawn`` subprocess, so its peak resident memory is its
-own; timings are the median of repeated runs after warm-up. The plain reference network
-(fp32, Conv1d k=1, same weights) is measured in the same run so ratios compare like with like.
+catre's fp32 and bf16 paths are timed through :class:`catre.Refiner` itself
+(:meth:`~catre.Refiner.iterate`, the network iterations behind :meth:`~catre.Refiner.refine`), so
+its precision, chunking and ``compile`` choices are the ones measured. Every configuration is
+timed in a fresh ``spawn`` subprocess, so its peak resident memory is its own; timings are the
+median of repeated runs after warm-up. The plain reference network (fp32, Conv1d k=1, same
+weights) is measured in the same run so ratios compare like with like.
 """
 
 from __future__ import annotations
@@ -22,8 +25,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..model.catre import CATRE, Pose, auto_chunk, bf16_copy
-from ..model.config import CatreConfig
+from .model.catre import CATRE, Pose
+from .model.config import CatreConfig
+from .refiner import Precision, Refiner
 
 PATHS = ("reference", "fp32", "bf16")
 
@@ -63,7 +67,11 @@ def network_flops(cfg: CatreConfig, layout: str = "reference") -> float:
 
 # ----------------------------------------------------------------------------- inputs
 def synthetic_inputs(cfg: CatreConfig, batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, Pose]:
-    """Observed box-surface points, a box prior and a perturbed pose (``batch`` objects)."""
+    """Observed points in a box, a box prior and a perturbed pose of ``batch`` (B) objects.
+
+    Returns ``obs: (B, N_o, 3)``, ``prior: (B, N_p, 3)`` and ``Pose(R (B, 3, 3), t (B, 3), s (B, 3))``
+    (float32, CPU, seeded).
+    """
     g = torch.Generator().manual_seed(seed)
     t = torch.tensor([0.0, 0.0, 0.7]) + torch.randn(batch, 3, generator=g) * 0.05
     s = torch.rand(batch, 3, generator=g) * 0.15 + 0.05
@@ -102,43 +110,43 @@ def _sync_for(device: torch.device) -> Callable[[], None]:
 
 
 # ----------------------------------------------------------------------------- workers
-def _build(path: str, cfg: CatreConfig, state_file: str, device: torch.device) -> torch.nn.Module:
-    from ..model.reference import ReferenceCATRE
+def _reference(cfg: CatreConfig, state_file: str, device: torch.device) -> torch.nn.Module:
+    from .model.reference import ReferenceCATRE
 
+    net = ReferenceCATRE(cfg.n_obs, cfg.n_prior)
     state = torch.load(state_file, map_location="cpu", weights_only=True)
-    if path == "reference":
-        net = ReferenceCATRE(cfg.n_obs, cfg.n_prior)
-        net.load_state_dict(state, strict=False)  # it also holds the unused norms
-    else:
-        net = CATRE(cfg)
-        net.load_state_dict(state)
-        if path == "bf16":
-            net = bf16_copy(net)
+    net.load_state_dict(state, strict=False)  # it also holds the unused norms
     return net.to(device).eval()
+
+
+def _refiner(job: dict[str, Any], cfg: CatreConfig, device: torch.device) -> Refiner:
+    net = CATRE(cfg)
+    net.load_state_dict(torch.load(job["state_file"], map_location="cpu", weights_only=True))
+    # The refiner makes the bf16 copy, picks the chunk size and compiles, as for any user.
+    return Refiner(net, device=device, precision=job["path"], chunk_size=job.get("chunk"),
+                   compile=bool(job.get("compile")))  # fmt: skip
 
 
 def _inference_worker(job: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(job["threads"])
     device = torch.device(job["device"])
     cfg = CatreConfig.from_dict(job["config"])
-    net = _build(job["path"], cfg, job["state_file"], device)
     obs, prior, pose = synthetic_inputs(cfg, job["batch"])
     obs, prior = obs.to(device), prior.to(device)
     pose = Pose(*(x.to(device) for x in pose))
     iters = job["iters"]
 
     if job["path"] == "reference":
+        net = _reference(cfg, job["state_file"], device)
 
         def run() -> Any:
             return net.refine(obs, prior, *pose, iters=iters)
     else:
-        chunk = job.get("chunk") or auto_chunk(cfg)  # as catre.Refiner does
-        if job.get("compile"):  # as Refiner(compile=True): CUDA graphs on a GPU
-            mode = "reduce-overhead" if device.type == "cuda" else None
-            net.forward = torch.compile(net.forward, dynamic=False, mode=mode)
+        # Tensors already sampled and on the device: the timing is the network's, not numpy's.
+        refiner = _refiner(job, cfg, device)
 
         def run() -> Any:
-            return net.iterate(obs, prior, pose, iters=iters, chunk=chunk)
+            return refiner.iterate(obs, prior, pose, iters=iters)
 
     with torch.inference_mode():
         dt = _median_time(run, job["warmup"], job["repeats"], _sync_for(device))
@@ -149,8 +157,8 @@ def _inference_worker(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _train_worker(job: dict[str, Any]) -> dict[str, Any]:
-    from ..geometry.symmetry import CATEGORIES  # noqa: F401  (import cost outside the timing)
-    from ..train.losses import catre_losses, total_loss
+    from .geometry.symmetry import CATEGORIES  # noqa: F401  (import cost outside the timing)
+    from .train.losses import catre_losses, total_loss
 
     torch.set_num_threads(job["threads"])
     device = torch.device(job["device"])
@@ -198,7 +206,8 @@ def matmul_peak(
     size: tuple[int, int, int] = (16384, 1024, 1024),
     repeats: int = 5,
 ) -> float:
-    """Measured FLOP/s of one large matrix product (the roofline the network is judged by)."""
+    """Measured FLOP/s of one large matrix product ``(M, K) @ (K, N)``, ``size = (M, K, N)``
+    (the roofline the network is judged by)."""
     M, K, N = size
     a = torch.randn(M, K, device=device, dtype=dtype)
     b = torch.randn(K, N, device=device, dtype=dtype)
@@ -207,6 +216,7 @@ def matmul_peak(
 
 
 def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` reports."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -219,6 +229,8 @@ def cpu_name() -> str:
 # ----------------------------------------------------------------------------- report
 @dataclass
 class BenchResult:
+    """Everything ``catre bench`` reports (:meth:`to_dict` is the JSON report)."""
+
     config: str
     n_obs: int
     n_prior: int
@@ -236,12 +248,14 @@ class BenchResult:
     bf16_vs_fp32: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
+        """The report as plain JSON-ready types."""
         return asdict(self)
 
 
 def pose_difference(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> dict[str, float]:
-    """Median/max rotation (deg) and translation (mm) differences of two ``(R, t, s)`` batches."""
-    from ..geometry.rotations import geodesic_angle
+    """Median/max rotation (deg) and translation (mm) differences of two ``(R, t, s)`` batches,
+    ``R: (B, 3, 3)``, ``t: (B, 3)`` metres (``s`` is not compared)."""
+    from .geometry.rotations import geodesic_angle
 
     rot = np.degrees(geodesic_angle(np.asarray(a[0], np.float64), np.asarray(b[0], np.float64)))
     tra = np.linalg.norm(np.asarray(a[1], np.float64) - np.asarray(b[1], np.float64), axis=-1) * 1000
@@ -271,8 +285,10 @@ def run_benchmark(
 ) -> BenchResult:
     """Measure everything ``catre bench`` reports (see the module docstring).
 
-    ``compile``: time catre's fp32 / bf16 paths under ``torch.compile`` (``reduce-overhead``, i.e.
-    CUDA graphs, on a GPU); warm-up runs absorb the compilation. The reference stays eager.
+    ``batches``: batch sizes B, each timed on ``(B, N_o, 3)`` observed and ``(B, N_p, 3)`` prior
+    points. ``compile``: time catre's fp32 / bf16 paths as ``Refiner(compile=True)``
+    (``reduce-overhead``, i.e. CUDA graphs, on a GPU); warm-up runs absorb the compilation. The
+    reference stays eager.
     """
     say = progress or (lambda _msg: None)
     dev = torch.device(device)
@@ -349,16 +365,19 @@ def _precision_difference(net: CATRE, n: int, iters: int, device: torch.device) 
     obs, prior, pose = synthetic_inputs(net.config, n, seed=3)
     obs, prior = obs.to(device), prior.to(device)
     pose = Pose(*(x.to(device) for x in pose))
-    fp32 = copy.deepcopy(net).to(device).float().eval()
-    bf16 = bf16_copy(net).to(device).eval()
-    with torch.inference_mode():
-        a = fp32.iterate(obs, prior, pose, iters=iters)[-1]
-        b = bf16.iterate(obs, prior, pose, iters=iters)[-1]
-    return pose_difference([x.cpu().numpy() for x in a], [x.cpu().numpy() for x in b])
+    model = copy.deepcopy(net).float()  # Refiner moves and switches its model; the caller's stays
+
+    def final(precision: Precision) -> list[np.ndarray]:
+        # All n objects in one chunk, as this difference has always been measured: the chunk
+        # size changes bf16's rounding (not its size), so reported numbers stay comparable.
+        refiner = Refiner(model, device=device, precision=precision, chunk_size=n)
+        return [x.float().cpu().numpy() for x in refiner.iterate(obs, prior, pose, iters=iters)[-1]]
+
+    return pose_difference(final("fp32"), final("bf16"))
 
 
 def format_table(res: BenchResult) -> str:
-    """The human-readable report."""
+    """The human-readable report of ``res`` (a few header lines, then one row per measurement)."""
     lines = [
         f"catre bench: config '{res.config}' (N_o={res.n_obs}, N_p={res.n_prior}, {res.iters} iterations), "
         f"weights: {res.weights}",
