@@ -14,8 +14,9 @@ import torch
 
 from .checks import as_finite_array, check_pose
 from .data.camera import Intrinsics
-from .data.observation import FailReason, observe_frame, sample_points
+from .data.observation import FailReason, fit_support_plane, observe_frame, sample_points
 from .data.priors import bundled_prior, resolve_prior
+from .geometry.fit import fit_score
 from .model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from .model.checkpoint import load_checkpoint, load_official
 from .model.config import CatreConfig, get_config
@@ -31,14 +32,17 @@ MIN_POINTS = 8
 class RefineResult:
     """Refined poses, numpy, with the batch shape of the input.
 
-    ``R: (B, 3, 3)``, ``t: (B, 3)``, ``s: (B, 3)`` (or without ``B`` for one object), and
-    ``history``: one ``(R, t, s)`` per iteration, the last equal to ``(R, t, s)``.
+    ``R: (B, 3, 3)``, ``t: (B, 3)``, ``s: (B, 3)`` (or without ``B`` for one object),
+    ``history``: one ``(R, t, s)`` per iteration, the last equal to ``(R, t, s)``, and ``fit``:
+    ``(B,)`` (or a float) the share of observed points near the refined, posed prior
+    (:func:`catre.geometry.fit.fit_score`): high when the refinement explains the observation.
     """
 
     R: np.ndarray
     t: np.ndarray
     s: np.ndarray
     history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    fit: np.ndarray | float = float("nan")
 
     def __len__(self) -> int:
         return 1 if self.R.ndim == 2 else len(self.R)
@@ -63,6 +67,8 @@ class FrameRefineResult:
         init: ``(R, t, s)`` the initial poses, ``(B, 3, 3), (B, 3), (B, 3)``.
         points: (B, N_o, 3) the sampled observed clouds (zeros where the observation failed).
         reasons: B entries, None for refined objects, else the :class:`FailReason` code.
+        fit: (B,) the fit score of each refined pose (:attr:`RefineResult.fit`), NaN where
+            ``ok`` is False.
     """
 
     R: np.ndarray
@@ -75,6 +81,7 @@ class FrameRefineResult:
     init: tuple[np.ndarray, np.ndarray, np.ndarray]
     points: np.ndarray
     reasons: list[FailReason | None] = field(default_factory=list)
+    fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return len(self.R)
@@ -129,6 +136,9 @@ class FrameRefiner(abc.ABC):
     """
 
     name: str = "refiner"
+    #: observation switches (the robustness ablations); :meth:`refine_frame` can override them
+    recrop: bool = False
+    remove_plane: bool = False
     n_obs: int
     n_prior: int | None
     iters: int
@@ -171,6 +181,8 @@ class FrameRefiner(abc.ABC):
         min_points: int = MIN_POINTS,
         ball: bool = True,
         object_seeds: Sequence[Any] | None = None,
+        recrop: bool | None = None,
+        remove_plane: bool | None = None,
     ) -> FrameRefineResult:
         """Refine every object of one RGB-D frame in one batch (observations built here).
 
@@ -193,6 +205,10 @@ class FrameRefiner(abc.ABC):
                 :func:`catre.data.inits.object_seed`); default: the refiner's ``seed`` for each.
                 Every object draws its points from its own generator, so its pose does not depend
                 on the other objects of the batch or on its position in it.
+            recrop: re-apply the ball filter around each iteration's estimate (one observation
+                per iteration) instead of only around the init; default :attr:`recrop`.
+            remove_plane: drop the mask points on (or behind) the frame's support plane
+                (:func:`catre.data.observation.fit_support_plane`); default :attr:`remove_plane`.
 
         Raises:
             ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
@@ -221,18 +237,27 @@ class FrameRefiner(abc.ABC):
         if object_seeds is not None and len(object_seeds) != B:
             raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
         seeds = list(object_seeds) if object_seeds is not None else [self.seed] * B
-        obs = observe_frame(
-            depth,
-            K,
-            masks,
-            t0,
-            s0,
-            n_points=self.n_obs,
-            rng=[np.random.default_rng(sd) for sd in seeds],
-            ball=ball,
-            depth_scale=depth_scale,
-            instance_ids=instance_ids,
-        )
+        recrop = self.recrop if recrop is None else bool(recrop)
+        remove_plane = self.remove_plane if remove_plane is None else bool(remove_plane)
+        plane = fit_support_plane(depth, K, depth_scale, rng=self.seed) if remove_plane else None
+
+        def observe(sel: np.ndarray, t_c: np.ndarray, s_c: np.ndarray) -> Any:
+            m = np.asarray(masks)
+            return observe_frame(
+                depth,
+                K,
+                m[sel] if m.ndim == 3 else m,
+                t_c,
+                s_c,
+                n_points=self.n_obs,
+                rng=[np.random.default_rng(seeds[i]) for i in sel],
+                ball=ball,
+                depth_scale=depth_scale,
+                instance_ids=None if instance_ids is None else np.asarray(instance_ids)[sel],
+                plane=plane,
+            )
+
+        obs = observe(np.arange(B), t0, s0)
         ok = obs.ok.copy()
         errors = list(obs.errors)
         reasons = list(obs.reasons)
@@ -246,8 +271,13 @@ class FrameRefiner(abc.ABC):
         hist_t = np.broadcast_to(t0.astype(np.float32), (iters, B, 3)).copy()
         hist_s = np.broadcast_to(s0.astype(np.float32), (iters, B, 3)).copy()
         idx = np.flatnonzero(ok)
+        fit = np.full(B, np.nan)
         if len(idx):
-            out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx], iters=iters)
+            if recrop and iters > 1:
+                out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx],
+                                             idx, iters)  # fmt: skip
+            else:
+                out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx], iters=iters)
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -260,13 +290,39 @@ class FrameRefiner(abc.ABC):
                 errors[idx[j]] = f"refinement diverged: {what}"
                 reasons[idx[j]] = FailReason.DIVERGED
             good = ~bad
-            for k, (Rk, tk, sk) in enumerate(out.history):
-                sel = idx[good]
+            sel = idx[good]
+            for k in range(iters):  # a method without iterations (ICP) repeats its one result
+                Rk, tk, sk = out.history[min(k, len(out.history) - 1)]
                 hist_R[k, sel], hist_t[k, sel], hist_s[k, sel] = Rk[good], tk[good], sk[good]
+            fit[sel] = np.asarray(out.fit, np.float64).reshape(-1)[good]
         history = [(hist_R[k], hist_t[k], hist_s[k]) for k in range(iters)]
         n_valid = np.where(ok, obs.n_valid, 0)
         init = (R0.astype(np.float32), t0.astype(np.float32), s0.astype(np.float32))
-        return FrameRefineResult(*history[-1], history, ok, errors, n_valid, init, obs.points, reasons)
+        return FrameRefineResult(*history[-1], history, ok, errors, n_valid, init, obs.points, reasons, fit)
+
+    def _refine_recropped(
+        self,
+        observe: Any,
+        points: np.ndarray,
+        pri: np.ndarray,
+        R: np.ndarray,
+        t: np.ndarray,
+        s: np.ndarray,
+        idx: np.ndarray,
+        iters: int,
+    ) -> RefineResult:
+        """One iteration at a time, the cloud re-sampled in the ball around each new estimate
+        (an object whose new ball holds no point keeps its previous cloud)."""
+        history = []
+        for k in range(iters):
+            out = self.refine(points, pri, R, t, s, iters=1)
+            R, t, s = (np.asarray(x, np.float64) for x in (out.R, out.t, out.s))
+            history.append((out.R, out.t, out.s))
+            if k + 1 < iters and np.all(np.isfinite(t)) and np.all(np.isfinite(s) & (s > 0)):
+                again = observe(idx, t, s)
+                points = np.where(again.ok[:, None, None], again.points, points)
+        Rf, tf, sf = history[-1]
+        return RefineResult(Rf, tf, sf, history, fit_score(points, pri, Rf, tf, sf))
 
     def _prepare_prior(self, prior: Any, B: int) -> np.ndarray:
         if isinstance(prior, torch.Tensor):
@@ -288,6 +344,7 @@ class FrameRefiner(abc.ABC):
         if len(pri) != B:
             raise ValueError(f"prior holds {len(pri)} shape(s) but there are {B} objects")
         return np.ascontiguousarray(pri, dtype=np.float32)
+
 
 class Refiner(FrameRefiner):
     """Refine 9-DoF poses (R, t, size) of objects from their depth points and a shape prior.
@@ -424,7 +481,8 @@ class Refiner(FrameRefiner):
         else:
             history = [(hist_R[k], hist_t[k], hist_s[k]) for k in range(iters)]
         R_out, t_out, s_out = history[-1]
-        return RefineResult(R_out, t_out, s_out, history)
+        fit = fit_score(obs, pri, hist_R[-1], hist_t[-1], hist_s[-1])
+        return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit)
 
     def iterate(
         self, obs: torch.Tensor, prior: torch.Tensor, pose: Pose, iters: int | None = None

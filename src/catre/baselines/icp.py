@@ -32,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..checks import check_pose
+from ..geometry.fit import fit_score
 from ..refiner import ArrayLike, FrameRefiner, RefineResult, prepare_points
 
 __all__ = [
@@ -238,9 +239,10 @@ class IcpRefiner(FrameRefiner):
         Rs = np.stack([r.R for r in out]).astype(np.float32)
         ts = np.stack([r.t for r in out]).astype(np.float32)
         ss = np.stack([r.s for r in out]).astype(np.float32)
+        fit = fit_score(obs, pri, Rs, ts, ss)
         if single:
-            Rs, ts, ss = Rs[0], ts[0], ss[0]
-        return RefineResult(Rs, ts, ss, [(Rs, ts, ss)])
+            Rs, ts, ss, fit = Rs[0], ts[0], ss[0], fit[0]
+        return RefineResult(Rs, ts, ss, [(Rs, ts, ss)], fit)
 
 
 class NoRefiner(FrameRefiner):

@@ -60,6 +60,17 @@ def add_icp_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_observation_args(p: argparse.ArgumentParser) -> None:
+    """The observation switches shared by every method (the robustness ablations)."""
+    g = p.add_argument_group("observation (every method alike)")
+    g.add_argument(
+        "--recrop", action="store_true", help="re-crop the observed cloud around each iteration's estimate"
+    )
+    g.add_argument(
+        "--remove-plane", action="store_true", help="drop the points of the frame's support plane (RANSAC)"
+    )
+
+
 def icp_options(args: argparse.Namespace) -> dict[str, object]:
     """:func:`catre.pipeline.make_refiner`'s ICP keyword arguments from :func:`add_icp_args`."""
     return {

@@ -31,6 +31,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="results",
         help="results_*.pkl per image (NOCS/SPD/DualPoseNet style, default) or the reference init JSON",
     )
+    p.add_argument(
+        "--masks",
+        choices=("profile", "clean", "maskrcnn", "harsh"),
+        default="profile",
+        help="detection masks: the profile's dilation/erosion (default), or a detector-like mask model "
+        "(catre.data.masks: leakage onto the support plane, bleed, truncation)",
+    )
+    p.add_argument(
+        "--leak", type=float, default=None, help="with --masks: fix the background leakage at this fraction"
+    )
     p.add_argument("--split", metavar="FILE", help="list of frame ids to use (default: every frame)")
     p.add_argument("--overwrite", action="store_true", help="replace results_*.pkl files already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -38,8 +48,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from catre.data.masks import mask_profile
     from catre.data.perturb import perturb_dataset
 
+    noise = None
+    if args.masks != "profile":
+        noise = mask_profile(args.masks)
+        if args.leak is not None:
+            if not 0.0 <= args.leak <= 1.0:
+                raise ValueError(f"--leak must be in [0, 1], got {args.leak}")
+            noise = noise.with_leak(args.leak)
+    elif args.leak is not None:
+        raise ValueError("--leak needs --masks clean|maskrcnn|harsh")
     rep = perturb_dataset(
         args.data,
         args.profile,
@@ -50,10 +70,11 @@ def run(args: argparse.Namespace) -> int:
         split_file=args.split,
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        mask_noise=noise,
     )
     print(
         f"wrote {rep.detected} init poses of {rep.objects} objects ({rep.objects - rep.detected} missed) "
         f"in {rep.frames} frames to {rep.out} (profile {args.profile}, x{args.multiplier:g}, "
-        f"seed {args.seed})"
+        f"seed {args.seed}, masks {noise.name if noise else 'of the profile'})"
     )
     return 0

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_icp_args, add_model_args, print_refine_report
+from .common import add_icp_args, add_model_args, add_observation_args, print_refine_report
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -59,6 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="OBJ_ID=NAME",
         help="category of an obj_id (bottle, bowl, camera, can, laptop, mug); needed by --prior category",
     )
+    add_observation_args(p)
     add_icp_args(p)
     add_model_args(p)
     p.set_defaults(func=run)
@@ -78,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
         if bop_only:
             raise ValueError(f"{', '.join(bop_only)}: only used with --format bop")
     model = load_model(args)
-    refiner = make_refiner(args.method, model, device=args.device, precision=args.precision, seed=args.seed,
-                           **icp_options(args))  # fmt: skip
+    switches = {"recrop": args.recrop, "remove_plane": args.remove_plane, **icp_options(args)}
+    refiner = make_refiner(
+        args.method, model, device=args.device, precision=args.precision, seed=args.seed, **switches
+    )
     common = {"iters": args.iters, "vis": args.vis, "progress": not args.no_progress}
     if args.format == "bop":
         if not args.models:

@@ -28,6 +28,7 @@ from ..geometry.rotations import perturb_rotation
 from ..geometry.symmetry import CATEGORIES, is_symmetric
 from .bop import BopModelInfo, BopScene, list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from .camera import Intrinsics
+from .masks import MaskNoise, corrupt_depth, corrupt_mask, mask_profile
 from .nocs import list_frames, read_annotations, read_frame
 from .observation import observe_object
 from .priors import axes_prior, box_prior, load_mean_shapes, resolve_prior
@@ -167,6 +168,10 @@ class InitNoise:
         size_std: size std choices (metres, per axis).
         min_z: lower bound of the init depth (metres).
         min_size: lower bound of every init side length (metres).
+        size_rel_std: relative size error std choices (log-normal per axis, 0.1 = about 10 %),
+            applied after ``size_std`` when not empty. Real estimators are off by 8-25 % of the
+            size, far more than the reference's centimetre noise; without it the TS-Head never
+            sees a size error worth correcting.
     """
 
     rot_std_deg: tuple[float, ...] = (10.0, 5.0, 2.5, 1.25)
@@ -175,6 +180,7 @@ class InitNoise:
     max_rot_deg: float = 45.0
     min_z: float = 0.1
     min_size: float = 0.04
+    size_rel_std: tuple[float, ...] = ()
 
     def sample(
         self, R: np.ndarray, t: np.ndarray, size: np.ndarray, rng: np.random.Generator
@@ -184,6 +190,8 @@ class InitNoise:
         R_i = perturb_rotation(R, rs, rng, max_angle=math.radians(self.max_rot_deg), mode="axis")
         t_i = t + rng.normal(size=3) * float(rng.choice(self.trans_std))
         s_i = size + rng.normal(size=3) * float(rng.choice(self.size_std))
+        if self.size_rel_std:  # drawn only when set: older configs keep their random stream
+            s_i = s_i * np.exp(rng.normal(size=3) * float(rng.choice(self.size_rel_std)))
         t_i[2] = max(t_i[2], self.min_z)
         return R_i, t_i, np.maximum(s_i, self.min_size)
 
@@ -215,6 +223,9 @@ class ObjectSampleDataset(Dataset):
             ``num_workers > 0`` each worker process counts its own failures).
         depth_augment: training-time depth augmentation ``(depth (H, W) float32 metres,
             mask (H, W) bool, rng) -> depth`` applied before back-projection (DESIGN.md §5).
+        mask_noise: detector-like masks (:mod:`catre.data.masks`): a profile (name or
+            :class:`~catre.data.masks.MaskNoise`) or ``{profile: weight}``, one drawn per sample;
+            the sample is then observed through the corrupted mask and depth. None: exact masks.
 
     Item keys: ``points (n_obs, 3) float32`` camera frame, ``prior (n_prior, 3) float32`` object
     frame, ``R (3, 3)``, ``t (3,)``, ``size (3,)`` float32 ground truth, ``R_init``/``t_init``/
@@ -236,6 +247,7 @@ class ObjectSampleDataset(Dataset):
         categories: Sequence[str] | None = None,
         max_fallback: int = 10,
         depth_augment: DepthAugmentFn | None = None,
+        mask_noise: MaskNoise | str | Mapping[str, float] | None = None,
     ) -> None:
         if n_obs < 1 or n_prior < 1:
             raise ValueError(f"n_obs and n_prior must be >= 1, got {n_obs}, {n_prior}")
@@ -249,6 +261,7 @@ class ObjectSampleDataset(Dataset):
         self.init_noise = InitNoise() if init_noise is True else (init_noise or None)
         self.max_fallback = max_fallback
         self.depth_augment = depth_augment
+        self.mask_mix = _mask_mix(mask_noise)
         self.epoch = 0
         self.report = ReadReport()
 
@@ -330,6 +343,15 @@ class ObjectSampleDataset(Dataset):
             out.update(R_init=_f32(R_c), t_init=_f32(t_c), size_init=_f32(s_c))
         depth, depth_scale = frame.depth, frame.depth_scale
         mask = frame.instance_mask(inst)
+        if self.mask_mix:
+            profs, weights = self.mask_mix
+            prof = profs[int(rng.choice(len(profs), p=weights))]
+            if frame.mask is not None:
+                bg = frame.background_id
+                mask = corrupt_mask(frame.mask, inst, prof, rng, depth=depth, background_id=bg)
+            if prof.touches_depth:
+                metres = np.asarray(depth, np.float32) / np.float32(depth_scale)
+                depth, depth_scale = corrupt_depth(metres, mask, prof, rng), 1.0
         if self.depth_augment is not None:
             depth = self.depth_augment(np.asarray(depth, np.float32) / np.float32(depth_scale), mask, rng)
             depth_scale = 1.0
@@ -363,6 +385,22 @@ class ObjectSampleDataset(Dataset):
             frame_id=frame.frame_id,
         )
         return out
+
+
+def _mask_mix(
+    spec: MaskNoise | str | Mapping[str, float] | None,
+) -> tuple[list[MaskNoise], np.ndarray] | None:
+    """``(profiles, probabilities)`` of a ``mask_noise`` argument, None for exact masks."""
+    if spec is None:
+        return None
+    if isinstance(spec, (str, MaskNoise)):
+        return [mask_profile(spec)], np.ones(1)
+    if not spec:
+        return None
+    w = np.array([float(v) for v in spec.values()])
+    if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+        raise ValueError(f"mask_noise weights must be non-negative with a positive sum, got {dict(spec)}")
+    return [mask_profile(k) for k in spec], w / w.sum()
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:

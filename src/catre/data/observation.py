@@ -25,6 +25,7 @@ __all__ = [
     "ObservedPoints",
     "ball_filter",
     "ball_mask",
+    "fit_support_plane",
     "observe_frame",
     "observe_object",
     "sample_points",
@@ -192,6 +193,8 @@ def _observe(
     ball_ratio: float,
     ball_grow: float,
     ball_max_tries: int,
+    plane: np.ndarray | None = None,
+    plane_tol: float = 0.008,
 ) -> ObservedPoints:
     """Core of :func:`observe_object` on already validated frame inputs."""
     n_pix = int(mask.sum())
@@ -202,6 +205,13 @@ def _observe(
         raise ObservationError(
             FailReason.NO_DEPTH, f"depth is zero (no measurement) at all {n_pix} mask pixels"
         )
+    if plane is not None:
+        above = pts @ plane[:3] + plane[3] > plane_tol  # the camera's side of the support plane
+        if not above.any():
+            raise ObservationError(
+                FailReason.NO_POINT_NEAR_INIT, f"all {len(pts)} mask points lie on the support plane"
+            )
+        pts = pts[above]
     ratio = float("nan")
     kept = pts
     if ball:
@@ -296,6 +306,7 @@ def observe_frame(
     ball_ratio: float = 0.6,
     ball_grow: float = 1.2,
     ball_max_tries: int = 10,
+    plane: np.ndarray | None = None,
 ) -> FrameObservation:
     """Observed clouds of the B objects of one frame.
 
@@ -308,6 +319,8 @@ def observe_frame(
         s_inits: (B, 3) initial sizes (metres).
         instance_ids: (B,) label of each object in the label image; required with an (H, W) label
             image, not allowed with (B, H, W) masks.
+        plane: optional ``(4,)`` support plane ``(n, d)`` (:func:`fit_support_plane`): mask
+            points within 8 mm of it, or beyond it, are dropped before the ball filter.
 
     Returns:
         A :class:`FrameObservation`. Frame-level problems (bad depth, K, shapes) raise
@@ -364,8 +377,8 @@ def observe_frame(
         try:
             tb = check_vec3(t[b], "t_init")
             sb = check_vec3(s[b], "s_init")
-            g = gens[b]
-            obs = _observe(z, intr, mb, tb, sb, n_points, g, ball, ball_ratio, ball_grow, ball_max_tries)
+            ball_args = (ball, ball_ratio, ball_grow, ball_max_tries)
+            obs = _observe(z, intr, mb, tb, sb, n_points, gens[b], *ball_args, plane)
         except ObservationError as exc:
             errors[b], reasons[b] = str(exc), exc.reason
             continue
@@ -375,3 +388,55 @@ def observe_frame(
             continue
         points[b], ok[b], n_valid[b] = obs.points, True, obs.n_valid
     return FrameObservation(points, ok, n_valid, errors, reasons)
+
+
+def fit_support_plane(
+    depth: np.ndarray,
+    K: np.ndarray | Intrinsics,
+    depth_scale: float = 1000.0,
+    rng: RngLike = 0,
+    tol: float = 0.005,
+    n_trials: int = 200,
+    n_sample: int = 20000,
+) -> np.ndarray | None:
+    """The dominant plane of a depth frame (the table under the objects), by RANSAC.
+
+    Args:
+        depth: (H, W) uint16 depth (``depth_scale`` units per metre) or float metres.
+        K: (3, 3) camera matrix or :class:`~catre.data.camera.Intrinsics`.
+        rng: generator or seed of the random draws (a seed fixes the result).
+        tol: inlier distance (metres); n_trials: RANSAC hypotheses; n_sample: pixels used.
+
+    Returns:
+        ``(4,)`` float64 ``(n, d)`` with ``|n| = 1`` and the camera on the positive side
+        (``n . x + d > 0`` between the plane and the camera), refined by least squares on the
+        inliers; None when fewer than 1 % of the valid pixels lie on any plane.
+    """
+    z = depth_metres(depth, depth_scale)
+    pts, _ = backproject_metres(z, intrinsics_params(K), z > 0)
+    if len(pts) < 100:
+        return None
+    g = _as_rng(rng)
+    if len(pts) > n_sample:
+        pts = pts[g.choice(len(pts), n_sample, replace=False)]
+    best, best_n = None, 0
+    for _ in range(n_trials):
+        a, b, c = pts[g.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        inl = np.abs((pts - a) @ n) < tol
+        if inl.sum() > best_n:
+            best, best_n = inl, int(inl.sum())
+    if best is None or best_n < 0.01 * len(pts):
+        return None
+    q = pts[best].astype(np.float64)
+    centre = q.mean(axis=0)
+    n = np.linalg.svd(q - centre, full_matrices=False)[2][-1]  # least-squares normal
+    d = -float(n @ centre)
+    if d < 0:  # the camera (origin) on the positive side
+        n, d = -n, -d
+    return np.array([*n, d])
+

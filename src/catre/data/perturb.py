@@ -36,7 +36,8 @@ import numpy as np
 from scipy import ndimage
 
 from .dataset import InitNoise
-from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, mask_box, results_name
+from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, mask_box, object_seed, results_name
+from .masks import MaskNoise, corrupt_mask
 from .types import Frame, ObjectAnnotation
 
 __all__ = [
@@ -348,6 +349,9 @@ def perturb_objects(
     frame_id: str,
     multiplier: float = 1.0,
     masks: Mapping[int, np.ndarray] | None = None,
+    mask_noise: MaskNoise | str | None = None,
+    labels: np.ndarray | None = None,
+    depth: np.ndarray | None = None,
 ) -> list[ObjectAnnotation]:
     """Init estimates of the ground-truth ``objects`` of one frame.
 
@@ -358,6 +362,10 @@ def perturb_objects(
         frame_id: e.g. ``"scene_1/0000"``.
         masks: ``{inst_id: (H, W) bool}`` gt masks; when given each prediction gets a perturbed
             ``mask`` and the ``bbox`` of that mask, otherwise the gt ``bbox``.
+        mask_noise: a detector-like mask profile (:mod:`catre.data.masks`: ``"maskrcnn"``, ...)
+            used instead of the profile's own dilation / erosion; needs ``labels``, the (H, W)
+            instance image, and uses ``depth`` (leakage only onto pixels with a depth). Its draws
+            come from a second generator of the object, so the poses do not change with it.
 
     Returns:
         The detected objects in gt order (missed ones left out): ``inst_id`` = index in this
@@ -381,7 +389,11 @@ def perturb_objects(
             handle = not handle
         mask = None
         bbox = obj.bbox
-        if masks is not None and obj.inst_id in masks:
+        if mask_noise is not None and labels is not None:
+            rng_m = np.random.default_rng([*object_seed(seed, frame_id, obj.inst_id), 1])
+            mask = corrupt_mask(labels, obj.inst_id, mask_noise, rng_m, depth=depth)
+            bbox = mask_box(mask) or bbox
+        elif masks is not None and obj.inst_id in masks:
             k = min(int(d.u_mask * (2 * mask_px + 1)), 2 * mask_px) - mask_px
             mask = perturb_mask(masks[obj.inst_id], k)
             if mask.any():
@@ -411,11 +423,15 @@ def perturb_frame(
     seed: int,
     multiplier: float = 1.0,
     with_masks: bool = True,
+    mask_noise: MaskNoise | str | None = None,
 ) -> list[ObjectAnnotation]:
     """:func:`perturb_objects` of a :class:`~catre.data.types.Frame`'s objects (masks from the
-    frame when ``with_masks``)."""
+    frame when ``with_masks``, detector-like ones when ``mask_noise`` names a mask profile)."""
     masks = {o.inst_id: frame.instance_mask(o.inst_id) for o in frame.objects} if with_masks else None
-    return perturb_objects(frame.objects, profile, seed, frame.frame_id, multiplier, masks)
+    if mask_noise is not None and frame.mask is None:
+        raise ValueError(f"frame {frame.frame_id}: mask_noise needs the frame's instance image")
+    return perturb_objects(frame.objects, profile, seed, frame.frame_id, multiplier, masks,
+                           mask_noise=mask_noise, labels=frame.mask, depth=frame.depth)  # fmt: skip
 
 
 @dataclass
@@ -444,6 +460,7 @@ def perturb_dataset(
     split_file: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    mask_noise: MaskNoise | str | None = None,
 ) -> PerturbReport:
     """Write init poses of every frame of the NOCS-layout ``data`` directory.
 
@@ -453,6 +470,9 @@ def perturb_dataset(
     RLE, as :mod:`catre.data.inits` reads it). ``fmt="json"``: ``out`` is the reference init
     JSON (absolute sizes, ``pose_est``, ``bbox_est``, ``score``, ``mug_handle``, ``segmentation``
     of the perturbed mask, plus ``inst_id``).
+
+    ``mask_noise``: detection masks from a mask profile of :mod:`catre.data.masks` (leakage,
+    bleed, truncation) instead of the profile's dilation / erosion.
 
     An ``out`` directory that already holds ``results_*.pkl`` files is refused (a later
     ``catre eval nocs`` would count them) unless ``overwrite``, which deletes those files first;
@@ -486,7 +506,7 @@ def perturb_dataset(
     inits: dict[str, list[ObjectAnnotation]] = {}
     for fid in tqdm(frame_ids, desc=f"perturb ({profile})", unit="frame", disable=not progress):
         frame = nocs.read_frame(data, fid)
-        preds = perturb_frame(frame, prof, seed, with_masks=True)
+        preds = perturb_frame(frame, prof, seed, with_masks=True, mask_noise=mask_noise)
         rep.frames += 1
         rep.objects += len(frame.objects)
         rep.detected += len(preds)

@@ -196,6 +196,7 @@ def refine_bop(
                 "reason": res.reasons[j],
                 "refined_size_m": [float(v) for v in res.final[2][j]] if ok else None,
                 "n_points": int(res.n_valid[j]),
+                "fit": float(res.fit[j]) if ok else None,
             }
         if len(rep.vis) < vis:
             try:

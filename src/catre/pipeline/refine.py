@@ -17,7 +17,9 @@ copied (gt_*, pred_scores, pred_bboxes, pred_class_ids, ...), plus
   depth, too few points, diverged): they keep their initial pose everywhere; ``refine_errors``
   (n strings, "" when refined) says why, ``refine_reasons`` (n strings) the reason's code;
   ``refine_mask_source`` (n strings: ``own``, ``named``, ``box``, ``nearest`` or "") where each
-  mask came from; ``refine_info`` a dict of settings.
+  mask came from; ``refine_fit (n,)`` the fit score of each refined pose (share of its observed
+  points near the posed prior, :func:`catre.geometry.fit.fit_score`; NaN where not refined);
+  ``refine_info`` a dict of settings.
 
 Frames whose inputs are broken (missing or unreadable files, shapes that disagree) are reported
 and skipped, and counted; nothing is guessed.
@@ -67,6 +69,8 @@ def make_refiner(
     icp_direction: str = "scene-to-prior",
     icp_max_distance: float = 0.25,
     icp_max_iter: int = 50,
+    recrop: bool = False,
+    remove_plane: bool = False,
 ) -> FrameRefiner:
     """The refiner of a method name.
 
@@ -77,7 +81,28 @@ def make_refiner(
             when None), so the baselines see CATRE's points.
         n_obs: observed points per object, overriding the model's N_o (baselines only).
         icp_*: the ICP options (:func:`catre.baselines.icp_refine`).
+        recrop, remove_plane: the observation switches of
+            :meth:`catre.refiner.FrameRefiner.refine_frame` (re-crop around each iteration's
+            estimate; drop the support plane's points), for every method alike.
     """
+    ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
+                icp_max_iter)  # fmt: skip
+    ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
+    return ref
+
+
+def _make(
+    method: str,
+    model: CATRE | None,
+    device: str,
+    precision: Literal["fp32", "bf16"],
+    seed: int,
+    n_obs: int | None,
+    icp_method: str,
+    icp_direction: str,
+    icp_max_distance: float,
+    icp_max_iter: int,
+) -> FrameRefiner:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if method == "catre":
@@ -118,6 +143,7 @@ class FrameOutcome:
             refined); mask_source: B rules of :mod:`catre.data.inits` ("" = no mask);
             gt_ids: the gt instance lending each mask (None for own / no mask).
         n_valid: (B,) observed points before resampling; seconds: observation + refinement time.
+        fit: (B,) fit score of each refined pose, NaN where not refined.
         result: the :class:`~catre.refiner.FrameRefineResult`, None for "no refinement".
     """
 
@@ -133,6 +159,7 @@ class FrameOutcome:
     seconds: float
     notes: list[str] = field(default_factory=list)
     result: FrameRefineResult | None = None
+    fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def refine_inits(
@@ -164,7 +191,7 @@ def refine_inits(
             _, how, gids, notes = init_masks(inits, frame, exclusive)
             src = [h or "" for h in how]
         return FrameOutcome(init, init, [init, init], np.ones(B, bool), [""] * B, [""] * B, src, gids,
-                            np.zeros(B, np.int64), 0.0, notes)  # fmt: skip
+                            np.zeros(B, np.int64), 0.0, notes, None, np.full(B, np.nan))  # fmt: skip
     if frame is None:
         raise ValueError(f"frame {inits.frame_id}: {refiner.name} needs the frame's depth and masks")
     tic = time.perf_counter()
@@ -176,6 +203,7 @@ def refine_inits(
               f"({o.category}) matches it" for o in objs]  # fmt: skip
     reasons = [FailReason.NO_MASK.value] * B
     n_valid = np.zeros(B, dtype=np.int64)
+    fit = np.full(B, np.nan)
     hist: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [init]
     out = None
     if len(sel):
@@ -197,6 +225,7 @@ def refine_inits(
             errors[i] = "" if out.ok[k] else str(out.errors[k])
             reasons[i] = "" if out.ok[k] else _reason(out, k)
         n_valid[sel] = out.n_valid
+        fit[sel] = out.fit
         for Rk, tk, sk in out.history:
             step = tuple(a.copy() for a in init)
             keep = sel[out.ok]
@@ -206,8 +235,21 @@ def refine_inits(
     else:
         hist.append(init)
     seconds = time.perf_counter() - tic
-    return FrameOutcome(init, hist[-1], hist, ok, errors, reasons, [h or "" for h in how], gids, n_valid,
-                        seconds, notes, out)  # fmt: skip
+    return FrameOutcome(
+        init,
+        hist[-1],
+        hist,
+        ok,
+        errors,
+        reasons,
+        [h or "" for h in how],
+        gids,
+        n_valid,
+        seconds,
+        notes,
+        out,
+        fit,
+    )
 
 
 def _reason(out: FrameRefineResult, k: int) -> str:
@@ -372,6 +414,8 @@ def refine_dataset(
                        device=_device(refiner), precision=_precision(refiner))  # fmt: skip
     info = {
         "method": refiner.name,
+        "recrop": refiner.recrop,
+        "remove_plane": refiner.remove_plane,
         "iters": iters,
         "n_obs": refiner.n_obs,
         "precision": rep.precision,
@@ -400,6 +444,7 @@ def refine_dataset(
                 "refine_errors": res.errors,
                 "refine_reasons": res.reasons,
                 "refine_mask_source": res.mask_source,
+                "refine_fit": res.fit.copy(),
                 "refine_info": {**info, "notes": sorted(set(fnotes))},
             }
             write_results_pkl(out_dir / name, result, extra)

@@ -29,6 +29,7 @@ class SynthSection:
     min_objects: int = 2
     max_objects: int = 6
     models: list[str] = field(default_factory=list)  # extra models, e.g. real_train_spd.pkl
+    exclude_models: list[str] = field(default_factory=list)  # model names left out (held-out test)
     abs_scale: str | None = None
     model_prob: float = 0.5
     camera: str = "real275"
@@ -51,6 +52,8 @@ class DataSection:
     prior: str = "bundled"  # bundled | mean_shape | box | axes
     mean_shape_path: str | None = None
     workers: int = 1
+    #: detector-like masks in training (catre.data.masks): {profile: weight}, one drawn per sample
+    mask_noise: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -63,6 +66,7 @@ class NoiseSection:
     max_rot_deg: float = 45.0
     min_z: float = 0.1
     min_size: float = 0.04
+    size_rel_std: list[float] = field(default_factory=list)  # relative size noise (log-normal), off
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""``catre train``: the paper's training protocol (spec §4-§5), resumable and distributed.
+"""``catre train``: the paper's training protocol (DESIGN.md §4-§5), resumable and distributed.
 
 - One model for all categories; init poses = ground truth + noise; iterations grow 1 -> 4 over the
   first epochs; each iteration starts from the previous (detached) prediction; the loss is summed
@@ -119,7 +119,11 @@ def _generate(split: SplitSection, root: Path) -> None:
         if not Path(path).is_file():
             log.warning("synth model file %s not found: generating procedural shapes only", path)
             continue
-        models += [point_model_to_shape(m) for m in load_point_models(path, s.abs_scale)]
+        models += [
+            point_model_to_shape(m)
+            for m in load_point_models(path, s.abs_scale)
+            if m.name not in set(s.exclude_models)
+        ]
     cfg = SynthConfig(
         intrinsics=NAMED_INTRINSICS[s.camera], frames_per_scene=s.frames, min_objects=s.min_objects,
         max_objects=s.max_objects, user_models=tuple(models), user_model_prob=s.model_prob,
@@ -132,8 +136,9 @@ def build_dataset(cfg: TrainConfig, split: SplitSection, root: Path, train: bool
                   n_obs: int, n_prior: int) -> ObjectSampleDataset:  # fmt: skip
     n = cfg.noise
     noise = InitNoise(
-        tuple(n.rot_std_deg), tuple(n.trans_std), tuple(n.size_std), n.max_rot_deg, n.min_z, n.min_size
-    )
+        tuple(n.rot_std_deg), tuple(n.trans_std), tuple(n.size_std), n.max_rot_deg, n.min_z, n.min_size,
+        tuple(n.size_rel_std),
+    )  # fmt: skip
     a = cfg.augment
     depth_aug = (
         DepthAugment(a.zero_fill_std, a.drop_prob, a.drop_frac, a.noise_prob, a.noise_level)
@@ -144,6 +149,7 @@ def build_dataset(cfg: TrainConfig, split: SplitSection, root: Path, train: bool
     return ObjectSampleDataset(
         source, n_obs=n_obs, n_prior=n_prior, prior=cfg.data.prior, seed=seed, init_noise=noise,
         mean_shape_path=cfg.data.mean_shape_path, depth_augment=depth_aug,
+        mask_noise=cfg.data.mask_noise if train and cfg.data.mask_noise else None,
     )  # fmt: skip
 
 

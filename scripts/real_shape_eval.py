@@ -1,0 +1,167 @@
+#!/usr/bin/env python
+"""The real-shape test of MODEL_CARD.md: held-out REAL275 instances, detector-like masks.
+
+    python scripts/real_shape_eval.py [--out runs/real_shapes] [--scenes 100] [--ckpt PT]
+
+The six REAL275 training instances that ``configs/synth_cpu_masks.yaml`` leaves out of training
+(one per category, read from that config) are placed on tables by the scene generator (every
+object one of them), rendered with the depth-sensor model, and given SPD-profile initial poses
+(seed 0) whose detection masks come from a mask profile of :mod:`catre.data.masks`:
+
+- ``maskrcnn``: a good detector (borders +-2 px, leakage onto the table up to 10 %, bleed, flying
+  pixels, holes, some truncation);
+- the leakage sweep: exact masks plus 0, 5, 10 and 20 % background (support-plane) pixels.
+
+On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE run
+through :func:`catre.pipeline.refine_dataset` on identical inputs (same masks, same sampled
+points, same seeds). Reported: the NOCS protocol for every method and every CATRE iteration,
+5°2cm / IoU75 / 2cm per class, and the relative size error per class before and after. Writes
+OUT/real_shapes.md and OUT/real_shapes.json. Needs ``../shared/data/nocs`` (or --nocs DIR).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from catre.data.inits import read_inits
+from catre.data.masks import mask_profile
+from catre.data.nocs import read_frame
+from catre.data.perturb import perturb_dataset
+from catre.data.results import read_raw_results
+from catre.data.shapes import load_point_models, point_model_to_shape
+from catre.data.synth import SynthConfig, generate_dataset
+from catre.eval.nocs import evaluate_nocs
+from catre.eval.plots import evaluate_iterations
+from catre.geometry.symmetry import CATEGORIES
+from catre.model import load_checkpoint, load_pretrained
+from catre.pipeline import make_refiner, refine_dataset
+from catre.train.config import load_config
+
+KEYS = ("iou_25", "iou_50", "iou_75", "5deg_2cm", "5deg_5cm", "10deg_2cm", "10deg_5cm", "5deg", "2cm")
+HEAD = ("IoU25", "IoU50", "IoU75", "5°2cm", "5°5cm", "10°2cm", "10°5cm", "5°", "2cm")
+CLASS_KEYS = ("5deg_2cm", "iou_75", "2cm")
+
+
+def size_errors(data: Path, results: Path) -> dict[str, list[float]]:
+    """Per category, the relative size error ``mean_axis |s - s_gt| / s_gt`` of every prediction."""
+    out: dict[str, list[float]] = {c: [] for c in CATEGORIES}
+    for f in read_inits(results):
+        gt = {o.inst_id: o for o in read_frame(data, f.frame_id).objects}
+        for o in f.objects:
+            g = gt.get(o.gt_inst_id) if o.gt_inst_id is not None else None
+            if g is not None:
+                out[g.category].append(float(np.mean(np.abs(o.s - g.size) / g.size)))
+    return out
+
+
+def _row(name: str, summ: dict) -> str:
+    return f"| {name} | " + " | ".join(f"{summ[k]:.1f}" for k in KEYS) + " |"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="runs/real_shapes")
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=4242)
+    ap.add_argument("--nocs", default="../shared/data/nocs", help="folder with real_train_spd.pkl")
+    ap.add_argument("--ckpt", help="a catre checkpoint (default: the shipped weights)")
+    ap.add_argument("--no-icp", action="store_true")
+    args = ap.parse_args()
+    out = Path(args.out)
+    model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
+    held_out = set(load_config("synth_cpu_masks").data.train.synth.exclude_models)
+    nocs = Path(args.nocs)
+    shapes = [
+        point_model_to_shape(m)
+        for m in load_point_models(nocs / "real_train_spd.pkl", nocs / "abs_scale_real_train.pkl")
+        if m.name in held_out
+    ]
+    if len(shapes) != len(held_out):
+        raise SystemExit(f"{nocs}: found {len(shapes)} of the {len(held_out)} held-out instances")
+    data = out / "test"
+    timings: dict[str, float] = {}
+    if not (data / "intrinsics.json").is_file():
+        tic = time.perf_counter()
+        cfg = SynthConfig(user_models=tuple(shapes), user_model_prob=1.0)
+        generate_dataset(data, args.scenes, seed=args.seed, config=cfg, workers=2)
+        timings["synth_s"] = time.perf_counter() - tic
+
+    clean = mask_profile("clean")
+    mask_sets = {"maskrcnn": mask_profile("maskrcnn")}
+    mask_sets.update({f"leak {int(100 * f)}%": clean.with_leak(f) for f in (0.0, 0.05, 0.1, 0.2)})
+    methods: dict[str, tuple[str, dict, str]] = {"init (SPD profile)": ("none", {}, "none")}
+    if not args.no_icp:
+        methods["ICP point-to-point"] = ("icp", {"icp_method": "point"}, "icp")
+        methods["ICP point-to-point + scale"] = ("icp", {"icp_method": "point-scale"}, "icp_scale")
+        methods["ICP point-to-point, plane removed"] = (
+            "icp", {"icp_method": "point", "remove_plane": True}, "icp_plane"
+        )  # fmt: skip
+    methods["CATRE"] = ("catre", {}, "catre")
+    methods["CATRE, re-crop each iteration"] = ("catre", {"recrop": True}, "catre_recrop")
+    methods["CATRE, plane removed"] = ("catre", {"remove_plane": True}, "catre_plane")
+    methods["CATRE, plane removed + re-crop"] = (
+        "catre",
+        {"remove_plane": True, "recrop": True},
+        "catre_both",
+    )
+
+    report: dict = {"held_out": sorted(held_out), "scenes": args.scenes, "sets": {}}
+    md: list[str] = []
+    for set_name, noise in mask_sets.items():
+        tag = set_name.replace(" ", "_").replace("%", "")
+        init = out / f"init_{tag}"
+        perturb_dataset(data, "spd", init, seed=0, overwrite=True, mask_noise=noise, progress=False)
+        table: dict[str, dict] = {}
+        per_class: dict[str, dict] = {}
+        sizes: dict[str, dict[str, list[float]]] = {"init": size_errors(data, init)}
+        for name, (method, opts, short) in methods.items():
+            path = out / f"{tag}_{short}"
+            tic = time.perf_counter()
+            refine_dataset(data, init, path, make_refiner(method, model, **opts), progress=False)  # type: ignore[arg-type]
+            timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
+            raw = read_raw_results(path)
+            if name == "CATRE":
+                for k, rep in enumerate(evaluate_iterations(raw)):
+                    if k:
+                        table[f"CATRE iteration {k}"] = rep.summary()
+                final = evaluate_nocs(raw)
+                sizes["CATRE"] = size_errors(data, path)
+            else:
+                final = evaluate_nocs(raw)
+                table[name] = final.summary()
+            per_class[name] = {c: {k: final.summary()["per_class"][c][k] for k in CLASS_KEYS}
+                               for c in CATEGORIES if c in final.summary().get("per_class", {})}  # fmt: skip
+        report["sets"][set_name] = {"table": table, "per_class": per_class, "size_rel_err": sizes}
+        md += [f"### {set_name}", "", "| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]
+        md += [_row(n, s) for n, s in table.items()]
+        md += ["", "Per class, 5°2cm / IoU75 / 2cm:", "", "| | " + " | ".join(CATEGORIES) + " |",
+               "|---|" + "---|" * len(CATEGORIES)]  # fmt: skip
+        for name, rows in per_class.items():
+            cells = [
+                "/".join(f"{rows[c][k]:.0f}" for k in CLASS_KEYS) if c in rows else "-" for c in CATEGORIES
+            ]
+            md.append(f"| {name} | " + " | ".join(cells) + " |")
+        md += ["", "Relative size error, mean (median), %:", "", "| | " + " | ".join(CATEGORIES) + " |",
+               "|---|" + "---|" * len(CATEGORIES)]  # fmt: skip
+        for name, errs in sizes.items():
+            cells = [
+                f"{100 * np.mean(errs[c]):.1f} ({100 * np.median(errs[c]):.1f})" if errs[c] else "-"
+                for c in CATEGORIES
+            ]
+            md.append(f"| {name} | " + " | ".join(cells) + " |")
+        md.append("")
+        print("\n".join(md[-(len(table) + len(per_class) + len(sizes) + 14) :]))
+    report["timings"] = timings
+    text = "\n".join(md)
+    (out / "real_shapes.md").write_text(text + "\n")
+    (out / "real_shapes.json").write_text(json.dumps(report, indent=1, default=float))
+    print(f"wrote {out / 'real_shapes.md'} and {out / 'real_shapes.json'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""The fit score, and refinement through leaking masks: finite results, failures reported."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import catre
+from catre.data.masks import MaskNoise, corrupt_mask
+from catre.data.priors import bundled_prior
+from catre.data.synth import SynthConfig, make_scene, render_frame
+from catre.geometry.fit import fit_score
+from catre.geometry.rotations import axis_angle_to_matrix
+
+
+def test_a_correct_pose_fits_better_than_a_20_degree_wrong_one() -> None:
+    prior = bundled_prior("camera")
+    R, t, s = np.eye(3), np.array([0.02, -0.01, 0.7]), np.array([0.12, 0.09, 0.1])
+    rng = np.random.default_rng(0)
+    visible = prior[prior[:, 2] < 0.1]  # a partial view: the near half
+    obs = (visible * s) @ R.T + t + rng.normal(scale=0.001, size=visible.shape)
+    wrong = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(20)) @ R
+    good, bad = fit_score(obs, prior, R, t, s), fit_score(obs, prior, wrong, t, s)
+    assert good > 0.9 and bad < good - 0.2
+    # batched: the same numbers, NaN for a non-finite pose
+    both = fit_score(
+        np.stack([obs, obs]), prior, np.stack([R, R]), np.stack([t, t * np.nan]), np.stack([s, s])
+    )
+    assert both[0] == pytest.approx(good) and np.isnan(both[1])
+    with pytest.raises(ValueError, match="tol"):
+        fit_score(obs, prior, R, t, s, tol=0.0)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cfg = SynthConfig(min_objects=3, max_objects=3, distance_range=(0.7, 0.9))
+    return render_frame(make_scene(8, 1, cfg), 0, 8, cfg), cfg.intrinsics
+
+
+def test_refine_frame_reports_fit_and_survives_leaking_masks(scene) -> None:
+    frame, K = scene
+    lab = frame.label
+    ids = [int(i) for i in lab["instance_ids"]]
+    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
+    R = np.asarray(lab["rotations"], np.float64)
+    t = np.asarray(lab["translations"], np.float64)
+    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    ref = catre.Refiner.from_pretrained()
+    leak = MaskNoise(leak=(0.2, 0.2), morph_px=(3, 3))
+    masks = np.stack(
+        [corrupt_mask(frame.mask, i, leak, np.random.default_rng(i), depth=frame.depth_mm) for i in ids]
+    )
+    # the last object sees only a sliver: fewer valid points than the refiner accepts
+    sliver = np.zeros_like(masks[-1])
+    ys, xs = np.nonzero((frame.mask == ids[-1]) & (frame.depth_mm > 0))
+    sliver[ys[:3], xs[:3]] = True
+    masks[-1] = sliver
+    out = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t + 0.01, s * 1.1, min_points=8)
+    assert np.all(np.isfinite(out.R)) and np.all(np.isfinite(out.t)) and np.all(out.s > 0)
+    assert out.ok[:-1].all() and not out.ok[-1]
+    assert out.reasons[-1] == "too_few_points" and "observed point" in out.errors[-1]
+    np.testing.assert_array_equal(out.t[-1], (t + 0.01)[-1].astype(np.float32))  # kept, not guessed
+    assert np.all((out.fit[:-1] >= 0) & (out.fit[:-1] <= 1)) and np.isnan(out.fit[-1])
+
+
+def test_support_plane_is_the_table(scene) -> None:
+    from catre.data.observation import fit_support_plane
+
+    frame, K = scene
+    plane = fit_support_plane(frame.depth_mm, K, rng=0)
+    assert plane is not None and plane[3] > 0 and abs(np.linalg.norm(plane[:3]) - 1) < 1e-9
+    from catre.data.depth import backproject
+
+    bg = backproject(frame.depth_mm, K, frame.mask == 255)
+    objs = backproject(frame.depth_mm, K, frame.mask != 255)
+    d_bg, d_obj = bg @ plane[:3] + plane[3], objs @ plane[:3] + plane[3]
+    assert np.mean(np.abs(d_bg) < 0.008) > 0.8  # the background is mostly table
+    assert np.median(d_obj) > 0.02  # objects stand on the camera's side of it
+
+
+def test_recrop_and_plane_removal_switches(scene) -> None:
+    frame, K = scene
+    lab = frame.label
+    ids = [int(i) for i in lab["instance_ids"]]
+    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
+    R = np.asarray(lab["rotations"], np.float64)
+    t = np.asarray(lab["translations"], np.float64) + 0.01
+    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    leak = MaskNoise(leak=(0.2, 0.2))
+    masks = np.stack(
+        [corrupt_mask(frame.mask, i, leak, np.random.default_rng(i), depth=frame.depth_mm) for i in ids]
+    )
+    ref = catre.Refiner.from_pretrained()
+    base = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
+    plane = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s, remove_plane=True)
+    recrop = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s, recrop=True)
+    for out in (base, plane, recrop):
+        assert out.ok.all() and len(out.history) == 4 and np.all(np.isfinite(out.t))
+    # without the table's points the cloud changes: fewer valid points, all off the plane
+    assert np.all(plane.n_valid < base.n_valid)
+    assert not np.allclose(recrop.t, base.t)  # re-cropping changes what later iterations see
+    ref.recrop = True  # the attribute is the default of the call
+    again = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
+    np.testing.assert_array_equal(again.t, recrop.t)
