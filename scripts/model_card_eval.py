@@ -70,10 +70,10 @@ def main() -> None:
         perturb_dataset(data, "spd", init, seed=0, overwrite=True)
         for name, (method, opts, path) in rows.items():
             tic = time.perf_counter()
-            refine_dataset(data, init, path, make_refiner(method, model, **opts))  # type: ignore[arg-type]
+            refine_dataset(data, init, path, make_refiner(method, model, **opts), overwrite=True)  # type: ignore[arg-type]
             timings[f"{name}_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    rep = refine_dataset(data, init, out / "catre", make_refiner("catre", model))
+    rep = refine_dataset(data, init, out / "catre", make_refiner("catre", model), overwrite=True)
     timings["catre_s"] = time.perf_counter() - tic
     timings["catre_objects_per_s"] = rep.objects_per_s
 

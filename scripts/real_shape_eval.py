@@ -122,7 +122,8 @@ def main() -> None:
         for name, (method, opts, short) in methods.items():
             path = out / f"{tag}_{short}"
             tic = time.perf_counter()
-            refine_dataset(data, init, path, make_refiner(method, model, **opts), progress=False)  # type: ignore[arg-type]
+            refiner = make_refiner(method, model, **opts)  # type: ignore[arg-type]
+            refine_dataset(data, init, path, refiner, progress=False, overwrite=True)
             timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
             raw = read_raw_results(path)
             if name == "CATRE":

@@ -16,6 +16,9 @@ import torch
 from .geometry.rotations import as_float_array, check_trailing_shape, is_rotation
 
 __all__ = [
+    "MAX_DISTANCE",
+    "MAX_SIZE",
+    "MIN_SIZE",
     "ROTATION_ATOL",
     "as_finite_array",
     "check_points",
@@ -26,6 +29,10 @@ __all__ = [
 
 #: Tolerance on ``max|R R^T - I|`` for rotations given to catre (stored ones are often float32).
 ROTATION_ATOL = 1e-3
+#: Plausible object sizes (box sides, metres) and distances from the camera (metres). Inputs
+#: outside are refused: they are almost always millimetres given as metres, or garbage.
+MIN_SIZE, MAX_SIZE = 1e-3, 5.0
+MAX_DISTANCE = 20.0
 
 
 def _as_float64(x: Any, name: str) -> np.ndarray:
@@ -87,7 +94,9 @@ def check_pose(R: Any, t: Any, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
     Raises:
         ValueError: naming ``R``, ``t`` or ``s``: non-numeric, NaN/inf, shapes that do not match,
-            an empty batch, a non-rotation or a non-positive size.
+            an empty batch, a non-rotation, a non-positive size, a size outside
+            [:data:`MIN_SIZE`, :data:`MAX_SIZE`] or a translation farther than
+            :data:`MAX_DISTANCE` (all in metres).
     """
     R, t, s = as_finite_array(R, "R"), as_finite_array(t, "t"), as_finite_array(s, "s")
     single = R.ndim == 2
@@ -107,6 +116,18 @@ def check_pose(R: Any, t: Any, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarr
     if len(bad):
         raise ValueError(
             f"s must be positive box side lengths; non-positive for batch item(s) {bad[:10].tolist()}"
+        )
+    bad = np.flatnonzero(((s < MIN_SIZE) | (s > MAX_SIZE)).any(axis=1))
+    if len(bad):
+        raise ValueError(
+            f"s must be box sides between {MIN_SIZE:g} and {MAX_SIZE:g} m (metres, not millimetres); "
+            f"batch item(s) {bad[:10].tolist()} have {s[bad[0]].tolist()}"
+        )
+    bad = np.flatnonzero(np.linalg.norm(t, axis=1) > MAX_DISTANCE)
+    if len(bad):
+        raise ValueError(
+            f"t must lie within {MAX_DISTANCE:g} m of the camera (metres, not millimetres); "
+            f"batch item(s) {bad[:10].tolist()} are at {np.linalg.norm(t[bad[0]]):.4g} m"
         )
     return R, t, s, single
 

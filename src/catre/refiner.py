@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .checks import as_finite_array, check_pose
+from .checks import MAX_DISTANCE, as_finite_array, check_pose
 from .data.camera import Intrinsics
 from .data.observation import FailReason, fit_support_plane, observe_frame, sample_points
 from .data.priors import bundled_prior, resolve_prior
@@ -114,6 +114,13 @@ def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> 
             raise ValueError(f"points[{i}] must have shape (N, 3), got {c.shape}")
         if len(c) < MIN_POINTS:
             raise ValueError(f"points[{i}] has {len(c)} point(s); at least {MIN_POINTS} are needed")
+        if np.abs(c).max() > MAX_DISTANCE:
+            raise ValueError(
+                f"points[{i}] reach {np.abs(c).max():.4g} m from the camera (more than {MAX_DISTANCE:g} m): "
+                "give them in metres"
+            )
+        if np.ptp(c, axis=0).max() < 1e-4:
+            raise ValueError(f"points[{i}] is degenerate: all its points lie within 0.1 mm of each other")
         # each cloud from its own generator: a pose must not depend on its batch-mates
         out[i] = c if len(c) == n_obs else sample_points(c, n_obs, np.random.default_rng(seed))
     return out
@@ -339,6 +346,16 @@ class FrameRefiner(abc.ABC):
             pri = np.stack([bundled_prior(c) for c in names]) if names else np.zeros((0, 1, 3))
         else:
             pri = resolve_prior(prior, self.n_prior, seed=self.seed)
+        extent = np.ptp(pri, axis=1).max(axis=1)  # (B,)
+        if np.any(extent < 1e-3):
+            raise ValueError(
+                f"prior is degenerate (zero extent) for item(s) {np.flatnonzero(extent < 1e-3)[:10].tolist()}"
+            )
+        if np.abs(pri).max() > 2.0:
+            raise ValueError(
+                f"prior must be normalised to a box of side 1 (coordinates within +-0.5), "
+                f"got coordinates up to {np.abs(pri).max():.4g}"
+            )
         if len(pri) == 1 and B > 1:
             pri = np.broadcast_to(pri, (B, *pri.shape[1:]))
         if len(pri) != B:

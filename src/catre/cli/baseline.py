@@ -57,6 +57,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     icp.add_argument(
         "--n-points", type=int, default=None, help="observed points per object (default: the model's N_o)"
     )
+    icp.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     icp.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(icp)
     icp.set_defaults(func=run)
@@ -69,6 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     none.add_argument("--init", required=True, help="init poses: results_*.pkl directory or init JSON")
     none.add_argument("--out", required=True, help="output directory of results_*.pkl")
     none.add_argument("--data", help="NOCS-layout dataset (needed for a JSON init: the ground truth)")
+    none.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     none.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(none)
     none.set_defaults(
@@ -100,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
     refiner = make_refiner(method, model, seed=args.seed, n_obs=args.n_points, icp_method=args.method,
                            icp_direction=args.direction, icp_max_distance=args.max_distance,
                            icp_max_iter=args.max_iter)  # fmt: skip
-    rep = refine_dataset(args.data, args.init, args.out, refiner, progress=not args.no_progress)
+    rep = refine_dataset(
+        args.data, args.init, args.out, refiner, progress=not args.no_progress, overwrite=args.overwrite
+    )
     print_refine_report(rep)
     return 1 if rep.done == 0 else 0

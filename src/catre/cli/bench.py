@@ -16,12 +16,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="batch sizes (default: 1 8 32)")
     p.add_argument("--paths", nargs="+", default=["reference", "fp32", "bf16"],
                    choices=["reference", "fp32", "bf16"], help="implementations to time")  # fmt: skip
-    p.add_argument("--iters", type=int, default=4)
-    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--iters", type=int, default=4, help="refinement iterations per forward (default 4)")
+    p.add_argument("--warmup", type=int, default=2, help="untimed runs before the timed ones (default 2)")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per case (the median is reported)")
     p.add_argument("--no-train", action="store_true", help="skip the training-throughput measurement")
-    p.add_argument("--train-batch", type=int, default=16)
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--train-batch", type=int, default=16, help="batch of the training measurement (default 16)"
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--compile", action="store_true", help="torch.compile catre paths (CUDA graphs on GPU)")
     p.add_argument("--json", metavar="OUT", default="bench.json", help="JSON report (default: bench.json)")

@@ -26,6 +26,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from catre.data.io import atomic_write_text
 from catre.data.results import read_raw_results as load_raw_results
 
 from .eval_bop import add_bop_parser
@@ -94,17 +95,17 @@ def run(args: argparse.Namespace) -> int:
 
     table = summaries_table(dict(zip(labels, reports, strict=True)), per_class=args.per_class, fmt="text")
     print(table, end="")
+    print("(average precision, %; NOCS protocol with the corrected 3D IoU)")
     if args.markdown:
         md = summaries_table(dict(zip(labels, reports, strict=True)), per_class=args.per_class)
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(md)
+        print(f"wrote {atomic_write_text(args.markdown, md)}")
     if args.json:
         if args.compare:
             payload: Any = {lab: rep.summary() for lab, rep in zip(labels, reports, strict=True)}
         else:
             payload = reports[0].summary()
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(_json_ready(payload), indent=2, allow_nan=False) + "\n")
+        text = json.dumps(_json_ready(payload), indent=2, allow_nan=False) + "\n"
+        print(f"wrote {atomic_write_text(args.json, text)}")
     if args.plot_dir:
         out = Path(args.plot_dir)
         plot_ap_curves(reports, out / "ap_curves.png", labels=labels if args.compare else None)
@@ -115,8 +116,10 @@ def run(args: argparse.Namespace) -> int:
             if res and all(ITER_RTS_KEY in d for d in res):
                 text = iteration_table(res, variant=args.variant)
                 name = f"iterations_{lab}.md" if args.compare else "iterations.md"
-                (out / name).write_text(text)
+                atomic_write_text(out / name, text)
                 print(f"\naccuracy vs iteration ({lab}):\n{text}", end="")
+        extra = " and iteration tables" if any(ITER_RTS_KEY in d for r in sets for d in r) else ""
+        print(f"wrote the AP curves{extra} to {out}")
     return 0
 
 
@@ -134,10 +137,10 @@ def run_tracking(args: argparse.Namespace) -> int:
         for msg in pairs.unpaired_pred[:10]:
             print(f"  {msg}")
     if args.markdown:
-        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(tracking_table(rep, per_class=args.per_class, fmt="markdown"))
+        md = tracking_table(rep, per_class=args.per_class, fmt="markdown")
+        print(f"wrote {atomic_write_text(args.markdown, md)}")
     if args.json:
         payload = {**rep.summary(), "pairing": pairs.summary()}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(_json_ready(payload), indent=2, allow_nan=False) + "\n")
+        text = json.dumps(_json_ready(payload), indent=2, allow_nan=False) + "\n"
+        print(f"wrote {atomic_write_text(args.json, text)}")
     return 0

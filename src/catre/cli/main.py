@@ -53,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         result = args.func(args)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:  # OSError: missing, existing, read-only or wrong-kind paths
         print(f"catre {args.command}: error: {exc}", file=sys.stderr)
         return 1
     return int(result or 0)

@@ -43,6 +43,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save N annotated frames in OUT/vis")
     p.add_argument("--seed", type=int, default=0, help="seed of the point sampling (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     b = p.add_argument_group("BOP (--format bop)")
     b.add_argument("--models", metavar="DIR", help="models directory (models_info.json, obj_XXXXXX.ply)")
@@ -83,7 +84,12 @@ def run(args: argparse.Namespace) -> int:
     refiner = make_refiner(
         args.method, model, device=args.device, precision=args.precision, seed=args.seed, **switches
     )
-    common = {"iters": args.iters, "vis": args.vis, "progress": not args.no_progress}
+    common = {
+        "iters": args.iters,
+        "vis": args.vis,
+        "progress": not args.no_progress,
+        "overwrite": args.overwrite,
+    }
     if args.format == "bop":
         if not args.models:
             raise ValueError("--format bop needs --models MODELS_DIR (models_info.json, obj_XXXXXX.ply)")

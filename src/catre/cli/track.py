@@ -46,6 +46,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save the first N frames annotated")
+    p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(p)
     p.set_defaults(func=run)
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed)
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
-                          progress=not args.no_progress)  # fmt: skip
+                          progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip
     print(
         f"tracked {rep.sequences} sequence(s), {rep.frames} frames, {rep.updates} object updates "
         f"({rep.reinits} (re-)initialisations, {rep.lost} lost) -> {rep.out}"

@@ -11,8 +11,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train a CATRE refiner from a YAML config",
         description="Train with the paper's protocol. CONFIG is a YAML file or a shipped config name "
-        "(synth_cpu, real275, camera25). Overrides: section.key=value, e.g. optim.lr=2e-4. "
-        "Multi-GPU / multi-node: torchrun --nproc_per_node N -m catre train CONFIG.",
+        f"({', '.join(_shipped_configs())}). Overrides: section.key=value, e.g. optim.lr=2e-4. "
+        "Multi-GPU / multi-node: torchrun --nproc_per_node N -m catre train CONFIG. "
+        "Needs the train extra: pip install 'catre[train]'.",
     )
     p.add_argument("config", help="YAML file or shipped config name")
     p.add_argument("overrides", nargs="*", help="section.key=value overrides")
@@ -21,6 +22,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this long")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default: cpu)")
     p.set_defaults(func=run)
+
+
+def _shipped_configs() -> list[str]:
+    """The config names shipped in ``catre/configs``."""
+    from importlib import resources
+
+    return sorted(
+        f.name[:-5]
+        for f in resources.files("catre").joinpath("configs").iterdir()
+        if f.name.endswith(".yaml")
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -78,7 +78,8 @@ def load_depth(path: str | os.PathLike[str]) -> np.ndarray:
 def intrinsics_params(K: np.ndarray | Intrinsics) -> tuple[float, float, float, float]:
     """``(fx, fy, cx, cy)`` from ``K: (3, 3)`` or an :class:`Intrinsics`.
 
-    ValueError naming ``K`` for a wrong shape, NaN/inf or non-positive focal lengths.
+    ValueError naming ``K`` for a wrong shape, NaN/inf, non-positive focal lengths, a skew, or a
+    last row other than ``(0, 0, 1)`` (a scaled or transposed matrix would give wrong points).
     """
     if isinstance(K, Intrinsics):
         return K.fx, K.fy, K.cx, K.cy
@@ -90,6 +91,10 @@ def intrinsics_params(K: np.ndarray | Intrinsics) -> tuple[float, float, float, 
     fx, fy, cx, cy = float(Km[0, 0]), float(Km[1, 1]), float(Km[0, 2]), float(Km[1, 2])
     if fx <= 0 or fy <= 0:
         raise ValueError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
+    if not np.allclose(Km[2], [0.0, 0.0, 1.0], atol=1e-9) or abs(Km[1, 0]) > 1e-9:
+        raise ValueError(f"K must have the last row (0, 0, 1) and K[1, 0] = 0, got {Km.tolist()}")
+    if abs(Km[0, 1]) > 1e-6 * fx:
+        raise ValueError(f"K has a skew K[0, 1] = {Km[0, 1]}; catre's pinhole model has none")
     return fx, fy, cx, cy
 
 

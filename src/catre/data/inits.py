@@ -56,6 +56,7 @@ __all__ = [
     "object_seed",
     "output_name",
     "poses_of",
+    "prepare_output_dir",
     "read_bop_inits",
     "read_inits",
     "results_name",
@@ -488,3 +489,26 @@ def poses_of(objs: Iterable[InitObject]) -> tuple[np.ndarray, np.ndarray, np.nda
     if not objs:
         return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3))
     return np.stack([o.R for o in objs]), np.stack([o.t for o in objs]), np.stack([o.s for o in objs])
+
+
+def prepare_output_dir(out: str | os.PathLike[str], overwrite: bool, pattern: str = "results_*.pkl") -> Path:
+    """Create the output directory ``out``; one rule for every command that writes results.
+
+    A directory that already holds files matching ``pattern`` is refused (a later evaluation
+    would count them with the new ones) unless ``overwrite``, which deletes them first.
+
+    Raises:
+        ValueError: ``out`` is a file, or holds earlier results and ``overwrite`` is False.
+    """
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out {p} is a file; a directory is needed")
+    stale = sorted(p.glob(pattern)) if p.is_dir() else []
+    if stale and not overwrite:
+        raise ValueError(
+            f"--out {p} already holds {len(stale)} {pattern} file(s); pass --overwrite to replace them"
+        )
+    for f in stale:
+        f.unlink()
+    p.mkdir(parents=True, exist_ok=True)
+    return p

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
@@ -9,27 +10,66 @@ import re
 from pathlib import Path
 from typing import Any
 
+#: The only globals a data pickle may name: numpy arrays, dtypes and scalars, and plain
+#: containers. Results, labels and shape files hold nothing else; anything more (a ``__reduce__``
+#: payload calling ``os.system``, any class) is refused before it can run.
+SAFE_PICKLE_GLOBALS: frozenset[tuple[str, str]] = frozenset(
+    {
+        *(
+            (m, n)
+            for m in ("numpy.core.multiarray", "numpy._core.multiarray")
+            for n in ("_reconstruct", "scalar")
+        ),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("_codecs", "encode"),  # bytes in Python-2 pickles (NOCS, SPD)
+        ("builtins", "set"),
+        ("builtins", "frozenset"),
+        ("builtins", "complex"),
+        ("builtins", "slice"),
+        ("builtins", "bytearray"),
+        ("collections", "OrderedDict"),
+    }
+)
+
+
+class _DataUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only :data:`SAFE_PICKLE_GLOBALS`."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in SAFE_PICKLE_GLOBALS:
+            raise pickle.UnpicklingError(
+                f"forbidden global {module}.{name}: a data pickle may hold numpy arrays and plain "
+                "containers only (this file would run code when loaded)"
+            )
+        return super().find_class(module, name)
+
 
 def load_pickle(path: str | os.PathLike[str]) -> Any:
-    """Unpickle ``path``; Python-2 pickles (NOCS ``gts``) are retried with ``latin1`` encoding.
+    """Unpickle the data file ``path`` with a restricted unpickler (:data:`SAFE_PICKLE_GLOBALS`);
+    Python-2 pickles (NOCS ``gts``) are retried with ``latin1`` encoding.
 
     Raises:
-        FileNotFoundError: missing file; ValueError: the file is not a readable pickle.
+        FileNotFoundError: missing file; ValueError: the file is not a readable pickle, or it
+        names a global outside the allowed set (the message names the file and the global;
+        nothing of the file has run).
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"pickle file not found: {p}")
-    try:
-        with p.open("rb") as f:
-            return pickle.load(f)
-    except UnicodeDecodeError:
+    data = p.read_bytes()
+    for encoding in ("ASCII", "latin1"):
         try:
-            with p.open("rb") as f:
-                return pickle.load(f, encoding="latin1")
-        except Exception as exc:
+            return _DataUnpickler(io.BytesIO(data), encoding=encoding).load()
+        except UnicodeDecodeError:
+            continue
+        except pickle.UnpicklingError as exc:
             raise ValueError(f"{p} cannot be unpickled: {exc}") from exc
-    except Exception as exc:  # pickle raises many types (EOFError, UnpicklingError, ...)
-        raise ValueError(f"{p} cannot be unpickled: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # pickle raises many types (EOFError, ValueError, ...)
+            raise ValueError(f"{p} cannot be unpickled: {type(exc).__name__}: {exc}") from exc
+    raise ValueError(f"{p} cannot be unpickled: not ASCII or latin-1 text in a Python-2 pickle")
 
 
 def load_json(path: str | os.PathLike[str], what: str = "JSON file") -> Any:

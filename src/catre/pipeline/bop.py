@@ -100,8 +100,10 @@ def refine_bop(
     iters: int | None = None,
     vis: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> RefineReport:
-    """Refine the estimates of the BOP19 CSV ``init`` on the BOP split ``data`` (module doc).
+    """Refine the estimates of the BOP19 CSV ``init`` on the BOP split ``data`` (module doc);
+    an ``out`` holding a ``results.csv`` is refused unless ``overwrite``.
 
     Returns:
         A :class:`~catre.pipeline.refine.RefineReport` (``unit="image"``, ``out`` the CSV).
@@ -120,7 +122,7 @@ def refine_bop(
         read_bop_scene,
     )
     from ..data.bop_results import BopEstimate, write_bop_results
-    from ..data.inits import read_bop_inits
+    from ..data.inits import prepare_output_dir, read_bop_inits
     from ..data.types import ReadReport
     from ..viz.draw import save_annotated
 
@@ -148,8 +150,7 @@ def refine_bop(
     priors = (
         _instance_priors(models_dir, infos, obj_ids, n_prior, refiner.seed) if prior == "instance" else None
     )
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
                        device=str(getattr(refiner, "device", "cpu")),
                        precision=str(getattr(refiner, "precision", "fp32")))  # fmt: skip

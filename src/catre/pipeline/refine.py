@@ -38,7 +38,16 @@ from typing import Any, Literal
 import numpy as np
 
 from ..baselines import IcpRefiner, NoRefiner
-from ..data.inits import InitFrame, init_masks, mask_box, object_seed, output_name, poses_of, read_inits
+from ..data.inits import (
+    InitFrame,
+    init_masks,
+    mask_box,
+    object_seed,
+    output_name,
+    poses_of,
+    prepare_output_dir,
+    read_inits,
+)
 from ..data.observation import FailReason
 from ..data.types import Frame
 from ..model.catre import CATRE
@@ -369,6 +378,7 @@ def refine_dataset(
     iters: int | None = None,
     vis: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> RefineReport:
     """Refine every frame of ``init`` on the NOCS-layout ``data`` and write ``results_*.pkl``.
 
@@ -380,6 +390,8 @@ def refine_dataset(
         refiner: :func:`make_refiner`'s (CATRE, ICP, none).
         iters: iterations (default: the refiner's).
         vis: save this many annotated frames in ``out/vis``.
+        overwrite: replace the ``results_*.pkl`` already in ``out`` (otherwise refused:
+            :func:`catre.data.inits.prepare_output_dir`).
 
     Returns:
         A :class:`RefineReport`. Broken frames are reported there, not raised.
@@ -408,8 +420,7 @@ def refine_dataset(
     names = [output_name(f) for f in frames]
     if len(set(names)) != len(names):
         raise ValueError(f"{init}: several results name the same frame; output names would clash")
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_output_dir(out, overwrite)
     rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
                        device=_device(refiner), precision=_precision(refiner))  # fmt: skip
     info = {

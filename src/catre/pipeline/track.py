@@ -144,6 +144,7 @@ def track_sequences(
     min_points: int = 32,
     vis: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> TrackRunReport:
     """Track every labelled object of the sequences under ``data`` (module doc).
 
@@ -155,6 +156,7 @@ def track_sequences(
         max_step: per-frame motion (m) beyond which a pose diverged (the object is lost).
         min_points: fewer observed points and the object is lost.
         vis: save the first ``vis`` frames annotated in ``out/vis``.
+        overwrite: replace the results already in ``out`` (otherwise refused).
 
     Raises:
         FileNotFoundError / ValueError: no frames, an unreadable init file, or an init file
@@ -162,7 +164,7 @@ def track_sequences(
     """
     from tqdm import tqdm
 
-    from ..data.inits import assign_gt, frame_key, read_inits, results_name
+    from ..data.inits import assign_gt, frame_key, prepare_output_dir, read_inits, results_name
     from ..data.io import atomic_write_text
     from ..data.nocs import read_frame
     from ..data.results import ImageResult, result_to_dict, write_results_pkl
@@ -186,7 +188,7 @@ def track_sequences(
         rep.init_not_in_data = [f.frame_id for f in init_frames if frame_key(f.frame_id) not in in_data]
         if len(rep.init_not_in_data) == len(init_frames):
             raise ValueError(f"--init {init}: none of its {len(init_frames)} frame(s) is in --data {data}")
-    rep.out.mkdir(parents=True, exist_ok=True)
+    prepare_output_dir(rep.out, overwrite)
 
     written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
     bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
