@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_model_args
+from .common import add_icp_args, add_model_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
-
     p = sub.add_parser(
         "baseline",
         help="baselines that write results_*.pkl like the refiner (ICP, no refinement)",
@@ -32,27 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     icp.add_argument("--data", required=True, help="NOCS-layout dataset (depth, masks)")
     icp.add_argument("--init", required=True, help="init poses: results_*.pkl directory or init JSON")
     icp.add_argument("--out", required=True, help="output directory of results_*.pkl")
-    icp.add_argument(
-        "--method",
-        choices=ICP_METHODS,
-        default="point",
-        help="point-to-point (rigid, default), point-to-plane (rigid), or point-to-point with a "
-        "uniform scale",
-    )
-    icp.add_argument("--max-iter", type=int, default=50, help="ICP iterations (default 50)")
-    icp.add_argument(
-        "--direction",
-        choices=ICP_DIRECTIONS,
-        default="scene-to-prior",
-        help="ICP source -> target: observed points to the placed prior (default; right for partial "
-        "views) or the prior to the observed points",
-    )
-    icp.add_argument(
-        "--max-distance",
-        type=float,
-        default=0.25,
-        help="correspondence cut-off as a fraction of the init box diagonal (default 0.25)",
-    )
+    add_icp_args(icp, prefix="")
     icp.add_argument("--seed", type=int, default=0, help="observed-point sampling seed (default 0)")
     icp.add_argument(
         "--n-points", type=int, default=None, help="observed points per object (default: the model's N_o)"
@@ -60,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     icp.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     icp.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(icp)
-    icp.set_defaults(func=run)
+    icp.set_defaults(func=run, baseline="icp")
     none = kinds.add_parser(
         "none",
         help="copy the init poses (the 'no refinement' row)",
@@ -73,15 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     none.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     none.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(none)
-    none.set_defaults(
-        func=run,
-        method="none",
-        seed=0,
-        max_iter=50,
-        direction="scene-to-prior",
-        max_distance=0.25,
-        n_points=None,
-    )
+    none.set_defaults(func=run, baseline="none", seed=0, n_points=None)
     p.set_defaults(func=lambda args: _no_baseline(p))
 
 
@@ -93,15 +63,13 @@ def _no_baseline(p: argparse.ArgumentParser) -> int:
 def run(args: argparse.Namespace) -> int:
     from catre.pipeline import make_refiner, refine_dataset
 
-    from .common import load_model, print_refine_report
+    from .common import icp_options, load_model, print_refine_report
 
-    if args.max_iter < 1:
-        raise ValueError(f"--max-iter must be >= 1, got {args.max_iter}")
-    method = "none" if args.method == "none" else "icp"
+    opts = icp_options(args) if args.baseline == "icp" else {}
+    if opts and opts["icp_max_iter"] < 1:  # type: ignore[operator]
+        raise ValueError(f"--max-iter must be >= 1, got {opts['icp_max_iter']}")
     model = load_model(args) if args.n_points is None else None
-    refiner = make_refiner(method, model, seed=args.seed, n_obs=args.n_points, icp_method=args.method,
-                           icp_direction=args.direction, icp_max_distance=args.max_distance,
-                           icp_max_iter=args.max_iter)  # fmt: skip
+    refiner = make_refiner(args.baseline, model, seed=args.seed, n_obs=args.n_points, **opts)  # type: ignore[arg-type]
     rep = refine_dataset(
         args.data, args.init, args.out, refiner, progress=not args.no_progress, overwrite=args.overwrite
     )

@@ -33,27 +33,34 @@ def load_model(args: argparse.Namespace) -> CATRE:
     return load_pretrained()
 
 
-def add_icp_args(p: argparse.ArgumentParser) -> None:
-    """The ICP baseline's options (``--method icp``; :class:`catre.baselines.IcpRefiner`)."""
+def add_icp_args(p: argparse.ArgumentParser, prefix: str = "icp-") -> None:
+    """The ICP baseline's options (:class:`catre.baselines.IcpRefiner`), as ``--{prefix}method``
+    etc. (``catre refine``: ``--icp-method``; ``catre baseline icp``: ``--method``); the parsed
+    values are ``args.icp_method``, ``icp_max_iter``, ``icp_direction``, ``icp_max_distance``."""
     from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
 
-    g = p.add_argument_group("ICP baseline (--method icp; needs Open3D)")
+    g = p.add_argument_group("ICP (needs Open3D)")
     g.add_argument(
-        "--icp-method",
+        f"--{prefix}method",
+        dest="icp_method",
         choices=ICP_METHODS,
         default="point",
         help="point-to-point (rigid, default), point-to-plane (rigid), or point-to-point with uniform scale",
     )
-    g.add_argument("--icp-max-iter", type=int, default=50, help="ICP iterations (default 50)")
     g.add_argument(
-        "--icp-direction",
+        f"--{prefix}max-iter", dest="icp_max_iter", type=int, default=50, help="ICP iterations (default 50)"
+    )
+    g.add_argument(
+        f"--{prefix}direction",
+        dest="icp_direction",
         choices=ICP_DIRECTIONS,
         default="scene-to-prior",
         help="ICP source -> target: observed points to the placed prior (default; right for partial "
         "views) or the prior to the observed points",
     )
     g.add_argument(
-        "--icp-max-distance",
+        f"--{prefix}max-distance",
+        dest="icp_max_distance",
         type=float,
         default=0.25,
         help="correspondence cut-off as a fraction of the init box diagonal (default 0.25)",
