@@ -15,6 +15,7 @@ from PIL import Image
 
 from catre.data.camera import CAMERA25, REAL275, Intrinsics
 from catre.data.depth import backproject
+from catre.data.nocs import list_frames
 from catre.data.render import apply_depth_noise, render_scene
 from catre.data.shapes import (
     REAL275_SIZE_STATS,
@@ -165,6 +166,31 @@ def test_dataset_is_deterministic_across_workers(dataset: tuple[Path, SynthConfi
             assert a == (tmp_path / "scene_1" / f"{f:04d}_{kind}").read_bytes(), kind
     for name in ("scene_1/0000_label.pkl", "scene_1/0001_meta.txt", "obj_models.pkl", "abs_scales.pkl"):
         assert (out / name).read_bytes() == (tmp_path / name).read_bytes(), name
+
+
+def test_an_interrupted_generation_resumes_to_the_same_files(
+    dataset: tuple[Path, SynthConfig], tmp_path: Path
+) -> None:
+    out, cfg = dataset
+    generate_dataset(tmp_path, 1, seed=3, config=cfg, progress=False)
+    # a run killed while writing frame 1: its meta file (written last) and the marker are missing,
+    # a temporary file is left behind
+    (tmp_path / "scene_1" / "0001_meta.txt").unlink()
+    (tmp_path / "scene_1" / "0001_depth.png").write_bytes(b"half")
+    (tmp_path / "scene_1" / ".0001_color.png.tmp").write_bytes(b"half")
+    (tmp_path / "synth_info.json").unlink()
+    assert list_frames(tmp_path) == ["scene_1/0000"]  # the half frame is not listed
+    generate_dataset(tmp_path, 1, seed=3, config=cfg, progress=False)
+    for name in (
+        "scene_1/0001_depth.png",
+        "scene_1/0001_meta.txt",
+        "scene_1/0000_label.pkl",
+        "obj_models.pkl",
+    ):
+        assert (out / name).read_bytes() == (tmp_path / name).read_bytes(), name
+    assert (tmp_path / "synth_info.json").is_file()
+    with pytest.raises(ValueError, match="another synthetic data set"):
+        generate_dataset(tmp_path, 1, seed=4, config=cfg, progress=False)
 
 
 def _object_coords(depth_m: np.ndarray, mask: np.ndarray, lab: dict, i: int, K: Intrinsics) -> np.ndarray:

@@ -28,10 +28,13 @@ split of the work over processes gives identical files.
 from __future__ import annotations
 
 import colorsys
+import ctypes
 import json
 import logging
 import os
 import pickle
+import signal
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, fields, replace
@@ -47,6 +50,7 @@ from tqdm import tqdm
 from catre.geometry.symmetry import CATEGORIES, category_id
 
 from .camera import REAL275, Intrinsics
+from .io import atomic_write_bytes, atomic_write_text, load_pickle
 from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
 
@@ -517,20 +521,33 @@ def _handle_fraction(o: SceneObject, T: np.ndarray, res: RenderResult, i: int, K
 
 
 def write_frame(frame: FrameData, scene_dir: str | os.PathLike[str], frame_index: int) -> None:
-    """Write one frame's files ``{XXXX}_color/_depth/_mask/_coord.png, _meta.txt, _label.pkl``."""
+    """Write one frame's files ``{XXXX}_color/_depth/_mask/_coord.png, _label.pkl, _meta.txt``.
+
+    Each file is written under a temporary name and renamed, ``_meta.txt`` last: readers list
+    frames by their meta file, so a frame interrupted half-way is never seen (and is redone by
+    :func:`generate_dataset`).
+    """
     d = Path(scene_dir)
     d.mkdir(parents=True, exist_ok=True)
     stem = d / f"{frame_index:04d}"
     level = 1  # fast zlib level: ~2x faster than the default for ~10% larger files
-    Image.fromarray(frame.color, "RGB").save(f"{stem}_color.png", compress_level=level)
+    done: list[tuple[Path, Path]] = []
+
+    def tmp(suffix: str) -> Path:
+        final = Path(f"{stem}{suffix}")
+        t = final.with_name(f".{final.name}.tmp")
+        done.append((t, final))
+        return t
+
+    Image.fromarray(frame.color, "RGB").save(tmp("_color.png"), format="PNG", compress_level=level)
     # uint16 -> 16-bit grayscale PNG (Pillow mode "I;16")
-    Image.fromarray(frame.depth_mm).save(f"{stem}_depth.png", compress_level=level)
-    Image.fromarray(frame.mask, "L").save(f"{stem}_mask.png", compress_level=level)
-    Image.fromarray(frame.coord, "RGB").save(f"{stem}_coord.png", compress_level=level)
-    with open(f"{stem}_meta.txt", "w") as f:
-        f.writelines(f"{i} {c} {name}\n" for i, c, name in frame.meta)
-    with open(f"{stem}_label.pkl", "wb") as f:
-        pickle.dump(frame.label, f, protocol=4)
+    Image.fromarray(frame.depth_mm).save(tmp("_depth.png"), format="PNG", compress_level=level)
+    Image.fromarray(frame.mask, "L").save(tmp("_mask.png"), format="PNG", compress_level=level)
+    Image.fromarray(frame.coord, "RGB").save(tmp("_coord.png"), format="PNG", compress_level=level)
+    tmp("_label.pkl").write_bytes(pickle.dumps(frame.label, protocol=4))
+    tmp("_meta.txt").write_text("".join(f"{i} {c} {name}\n" for i, c, name in frame.meta))
+    for t, final in done:  # the meta file last: it is what marks the frame as present
+        os.replace(t, final)
 
 
 # ----------------------------------------------------------------------------- data sets
@@ -538,7 +555,17 @@ def write_frame(frame: FrameData, scene_dir: str | os.PathLike[str], frame_index
 _STATE: dict[str, Any] = {}
 
 
+def _die_with_parent() -> None:
+    """Ask Linux to end this worker when its parent dies (a killed run leaves no orphans)."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:  # another libc: workers then end when their task queue closes
+            pass
+
+
 def _init_worker(out_dir: str, seed: int, config: SynthConfig) -> None:
+    _die_with_parent()
     _STATE.clear()
     _STATE.update(out=Path(out_dir), seed=seed, config=config, scenes={})
 
@@ -559,13 +586,23 @@ def _model_points(shape: ShapeModel, seed: int, n: int = 1024) -> np.ndarray:
 def _work(task: tuple[int, int]) -> dict[str, Any]:
     k, f = task
     scene = _scene(k)
-    frame = render_frame(scene, f, _STATE["seed"], _STATE["config"])
-    write_frame(frame, _STATE["out"] / f"scene_{k}", f)
+    done = _STATE["out"] / f"scene_{k}" / f"{f:04d}_meta.txt"
+    if done.is_file():  # written by an earlier, interrupted run: the same seed gives the same frame
+        labelled = len(load_pickle(done.with_name(f"{f:04d}_label.pkl"))["instance_ids"])
+        frame_counts = {"labelled": labelled, "skipped": 0, "resumed": 1}
+    else:
+        frame = render_frame(scene, f, _STATE["seed"], _STATE["config"])
+        write_frame(frame, _STATE["out"] / f"scene_{k}", f)
+        frame_counts = {
+            "labelled": len(frame.label["instance_ids"]),
+            "skipped": frame.n_skipped_small,
+            "resumed": 0,
+        }
     models = {}
     if f == 0:
         for o in scene.objects:
             models[o.shape.model_name] = (_model_points(o.shape, k), o.shape.size.astype(np.float64))
-    return {"labelled": len(frame.label["instance_ids"]), "skipped": frame.n_skipped_small, "models": models}
+    return {**frame_counts, "models": models}
 
 
 def generate_dataset(
@@ -585,6 +622,10 @@ def generate_dataset(
         config: generation settings.
         workers: processes (1 = in this process).
         progress: show a tqdm progress bar.
+
+    Resumable: frames already complete in ``out_dir`` (their ``_meta.txt`` exists, written last)
+    are kept and the rest rendered, with the same files as an uninterrupted run;
+    ``synth_info.json`` is written last and marks the data set as complete.
     """
     cfg = config or SynthConfig()
     if n_scenes < 1:
@@ -592,10 +633,25 @@ def generate_dataset(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir {out} is a file; a directory is needed")
     out.mkdir(parents=True, exist_ok=True)
     K = cfg.intrinsics
     cam = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
-    (out / "intrinsics.json").write_text(json.dumps(cam, indent=2) + "\n")
+    # What the frames depend on: a resumed run must be the same data set, never a mixture.
+    job = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("user_models", "intrinsics")}
+    job.update(seed=seed, intrinsics=cam, user_models=[m.model_name for m in cfg.user_models])
+    job_text = json.dumps(job, indent=2, sort_keys=True, default=list) + "\n"
+    job_file = out / "synth_job.json"
+    if job_file.is_file() and job_file.read_text() != job_text:
+        raise ValueError(
+            f"{out} holds frames of another synthetic data set (other seed or settings); use another out_dir"
+        )
+    if not job_file.is_file() and any(out.glob("scene_*/*_meta.txt")):
+        raise ValueError(f"{out} already holds frames that catre synth cannot resume; use another out_dir")
+    (out / "synth_info.json").unlink(missing_ok=True)  # written again, last, when complete
+    atomic_write_text(job_file, job_text)
+    atomic_write_text(out / "intrinsics.json", json.dumps(cam, indent=2) + "\n")
     tasks = [(k, f) for k in range(1, n_scenes + 1) for f in range(cfg.frames_per_scene)]
     t0 = time.perf_counter()
     results: list[dict[str, Any]] = []
@@ -624,10 +680,12 @@ def generate_dataset(
             np.frombuffer(np.ascontiguousarray(a, dtype=dtype).tobytes(), dtype=dtype).reshape(a.shape).copy()
         )
 
-    with open(out / "obj_models.pkl", "wb") as f:
-        pickle.dump({n: fresh(models[n][0], np.float32) for n in names}, f, protocol=4)
-    with open(out / "abs_scales.pkl", "wb") as f:
-        pickle.dump({n: fresh(models[n][1], np.float64) for n in names}, f, protocol=4)
+    atomic_write_bytes(
+        out / "obj_models.pkl", pickle.dumps({n: fresh(models[n][0], np.float32) for n in names}, protocol=4)
+    )
+    atomic_write_bytes(
+        out / "abs_scales.pkl", pickle.dumps({n: fresh(models[n][1], np.float64) for n in names}, protocol=4)
+    )
     labelled = sum(r["labelled"] for r in results)
     skipped = sum(r["skipped"] for r in results)
     if skipped:
@@ -646,5 +704,8 @@ def generate_dataset(
         user_models=[m.model_name for m in cfg.user_models],
         intrinsics=cam,
     )
-    (out / "synth_info.json").write_text(json.dumps(info, indent=2, default=list) + "\n")
+    resumed = sum(r["resumed"] for r in results)
+    if resumed:
+        log.info("kept %d frames of an earlier, interrupted run", resumed)
+    atomic_write_text(out / "synth_info.json", json.dumps(info, indent=2, default=list) + "\n")
     return SynthReport(out, n_scenes, len(tasks), seconds, labelled, skipped)

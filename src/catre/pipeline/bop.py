@@ -123,6 +123,7 @@ def refine_bop(
     )
     from ..data.bop_results import BopEstimate, write_bop_results
     from ..data.inits import prepare_output_dir, read_bop_inits
+    from ..data.io import atomic_write_text
     from ..data.types import ReadReport
     from ..viz.draw import save_annotated
 
@@ -244,7 +245,7 @@ def refine_bop(
         "broken_images": rep.broken,
         "objects": [o for o in objects if o],
     }
-    (out_dir / "refine_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    atomic_write_text(out_dir / "refine_info.json", json.dumps(info, indent=2) + "\n")
     rep.n_failed = n_failed_rows
     try:
         rep.n_without_init = max(len(list_bop_frames(split)) - len(frames), 0)

@@ -93,11 +93,14 @@ class TrainStep(nn.Module):
 
 # ----------------------------------------------------------------------------- data
 def prepare_split(split: SplitSection, name: str, d: Dist) -> Path:
-    """The split's root; a missing synthetic split is generated first (by rank 0)."""
+    """The split's root; a missing or incomplete synthetic split is generated (or resumed) first,
+    by rank 0. A split made by a recipe is complete once its ``synth_info.json`` exists (written
+    last); a half-written one is resumed, never trained on."""
     root = Path(split.root)
     if not split.root:
         raise ValueError(f"data.{name}.root is not set")
-    ready = root.is_dir() and any(root.glob("scene_*"))
+    has_frames = root.is_dir() and any(root.glob("scene_*"))
+    ready = has_frames and (split.synth is None or (root / "synth_info.json").is_file())
     if not ready:
         if split.synth is None:
             raise FileNotFoundError(f"data.{name}.root {root} does not exist and has no 'synth' recipe")
