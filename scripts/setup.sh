@@ -8,18 +8,25 @@ PY=${PYTHON:-python3}
 # torch first, pinned to the CPU wheel, when no torch is present: a bare "torch"
 # requirement would otherwise download a CUDA build of several GB.
 if ! "$PY" -c "import torch" >/dev/null 2>&1; then
+  echo "setup: installing torch==2.13.0 (CPU build)"
   "$PY" -m pip install --quiet "torch==2.13.0"
 fi
-"$PY" -m pip install --quiet -e ".[dev]"
+# --prefer-binary: a wheel, never a compile (fpsample's newest release has no wheel for every
+# Python; its older wheel gives the same samples)
+echo "setup: installing catre and its development tools (pip install -e '.[dev]')"
+"$PY" -m pip install --quiet --prefer-binary -e ".[dev]"
 
 # The ICP baseline's Open3D (CPU wheel) and the libusb it links against; optional: without
 # them `catre baseline icp` says how to install them and its tests skip.
 if ! "$PY" -c "import open3d" >/dev/null 2>&1; then
   if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libusb-1.0; then
+    echo "setup: installing Debian's libusb-1.0-0 (Open3D needs it)"
     (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null 2>&1 \
       || echo "setup: could not install libusb-1.0-0; the ICP baseline tests will skip"
   fi
-  "$PY" -m pip install --quiet "open3d-cpu>=0.18" || "$PY" -m pip install --quiet "open3d>=0.18" \
+  echo "setup: installing Open3D (the ICP baseline)"
+  "$PY" -m pip install --quiet --prefer-binary "open3d-cpu>=0.18" || "$PY" -m pip install --quiet "open3d>=0.18" \
     || echo "setup: could not install Open3D; the ICP baseline tests will skip"
 fi
 command -v pyenv >/dev/null 2>&1 && pyenv rehash || true
+echo "setup: done"

@@ -35,7 +35,7 @@ class Demo:
     n_detected: int
     n_objects: int
     weights: str
-    rows: np.ndarray  # (n, 7): rot0, rot1, trans0, trans1, iou0, iou1, ms/obj
+    rows: np.ndarray  # (n, 7): rot0, rot1, trans0, trans1, iou0, iou1, fit (%)
     categories: list[str]
     flags: list[str]
     mean: np.ndarray  # (7,)
@@ -89,9 +89,9 @@ def _check_table(d: Demo) -> None:
     assert (d.rows[:, :2] <= 180.0).all()
     ious = d.rows[:, 4:6]
     assert ((ious >= 0.0) & (ious <= 100.0)).all()
-    assert (d.rows[:, 6] > 0).all() and (d.rows[:, 6] == d.rows[0, 6]).all()  # ms/obj: the batch's
-    np.testing.assert_allclose(d.mean[:6], d.rows[:, :6].mean(axis=0), rtol=0, atol=_PRINT_TOL)
-    assert d.mean[6] == d.rows[0, 6]
+    assert ((d.rows[:, 6] >= 0) & (d.rows[:, 6] <= 100)).all()  # fit score, percent
+    np.testing.assert_allclose(d.mean, d.rows.mean(axis=0), rtol=0, atol=_PRINT_TOL)
+    assert re.search(r"refined in \d+ ms: \d+\.\d ms per object", d.text)
     assert f"wrote {d.out}" in d.text
     assert d.out.is_file()
     with Image.open(d.out) as im:

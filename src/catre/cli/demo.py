@@ -78,17 +78,18 @@ def run(args: argparse.Namespace) -> int:
     print("initial poses: ground truth perturbed with the SPD error profile (catre.data.perturb)")
     errs = (rep.rot_err, rep.trans_err, rep.iou)
     cols = ("rot err (deg)", "trans err (cm)", "3D IoU (%)")
-    head = f"{'#':>2} {'category':<8} " + " ".join(f"{c:>16}" for c in cols) + f" {'ms/obj':>7}"
+    head = f"{'#':>2} {'category':<8} " + " ".join(f"{c:>16}" for c in cols) + f" {'fit (%)':>7}"
     print(head)
     print("-" * len(head))
-    per_obj = rep.ms_per_object
+    fit = 100.0 * np.nan_to_num(out.fit, nan=0.0)
     for i in range(len(names)):
         cells = [f"{e[0, i]:6.1f} -> {e[1, i]:6.1f}" for e in errs]
         flag = "" if out.ok[i] else f"  not refined: {out.errors[i]}"
-        print(f"{i:>2} {names[i]:<8} {cells[0]:>16} {cells[1]:>16} {cells[2]:>16} {per_obj:7.1f}{flag}")
+        print(f"{i:>2} {names[i]:<8} {cells[0]:>16} {cells[1]:>16} {cells[2]:>16} {fit[i]:7.1f}{flag}")
     means = [f"{np.mean(e[0]):6.1f} -> {np.mean(e[1]):6.1f}" for e in errs]
     print("-" * len(head))
-    print(f"{'':>2} {'mean':<8} {means[0]:>16} {means[1]:>16} {means[2]:>16} {per_obj:7.1f}")
+    print(f"{'':>2} {'mean':<8} {means[0]:>16} {means[1]:>16} {means[2]:>16} {np.mean(fit):7.1f}")
+    print("fit: share of the observed points near the refined, posed prior (0 where not refined)")
     if kind == "random":
         print("(random weights: the 'refined' poses are not meaningful; pass --official PTH or --ckpt PT)")
     gt_poses = list(zip(*rep.gt, strict=True))
@@ -96,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     ref_poses = list(zip(out.R, out.t, out.s, strict=True))
     path = save_annotated(args.out, rep.color, rep.K, gt_poses, init_poses, ref_poses, labels=names)
     print(
-        f"wrote {path} (scene rendered in {rep.scene_seconds:.1f} s, refined in {1e3 * rep.seconds:.0f} ms)"
+        f"wrote {path} (scene rendered in {rep.scene_seconds:.1f} s, refined in {1e3 * rep.seconds:.0f} ms: "
+        f"{rep.ms_per_object:.1f} ms per object, one batch)"
     )
     if args.clouds:
         from catre.data.priors import resolve_prior
