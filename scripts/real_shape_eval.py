@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from catre.data.inits import read_inits
+from catre.data.io import load_pickle
 from catre.data.masks import mask_profile
 from catre.data.nocs import read_frame
 from catre.data.perturb import perturb_dataset
@@ -37,7 +38,8 @@ from catre.data.shapes import load_point_models, point_model_to_shape
 from catre.data.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
-from catre.geometry.symmetry import CATEGORIES
+from catre.eval.pose import rotation_error_deg, translation_error_cm
+from catre.geometry.symmetry import CATEGORIES, is_symmetric
 from catre.model import load_checkpoint, load_pretrained
 from catre.pipeline import make_refiner, refine_dataset
 from catre.train.config import load_config
@@ -57,6 +59,34 @@ def size_errors(data: Path, results: Path) -> dict[str, list[float]]:
             if g is not None:
                 out[g.category].append(float(np.mean(np.abs(o.s - g.size) / g.size)))
     return out
+
+
+def fit_separation(data: Path, results: Path) -> dict[str, float]:
+    """How well the fit score (``refine_fit``) tells good refinements (within 10° and 2 cm of the
+    gt) from bad ones: the mean score of each group and the AUC (chance 0.5)."""
+    good, bad = [], []
+    for path in sorted(results.glob("results_*.pkl")):
+        fit = np.asarray(load_pickle(path)["refine_fit"], np.float64)
+        f = read_inits(path)[0]
+        gt = {o.inst_id: o for o in read_frame(data, f.frame_id).objects}
+        for o, score in zip(f.objects, fit, strict=True):
+            g = gt.get(o.gt_inst_id) if o.gt_inst_id is not None else None
+            if g is None or not np.isfinite(score):
+                continue
+            sym = is_symmetric(g.category, g.handle_visible)
+            ok = rotation_error_deg(o.R, g.R, sym) <= 10 and translation_error_cm(o.t, g.t) <= 2
+            (good if ok else bad).append(score)
+    if not good or not bad:
+        return {"n_good": len(good), "n_bad": len(bad)}
+    g, b = np.asarray(good), np.asarray(bad)
+    auc = float(np.mean(g[:, None] > b[None]) + 0.5 * np.mean(g[:, None] == b[None]))
+    return {
+        "n_good": len(g),
+        "n_bad": len(b),
+        "fit_good": float(g.mean()),
+        "fit_bad": float(b.mean()),
+        "auc": auc,
+    }
 
 
 def _row(name: str, summ: dict) -> str:
@@ -132,12 +162,18 @@ def main() -> None:
                         table[f"CATRE iteration {k}"] = rep.summary()
                 final = evaluate_nocs(raw)
                 sizes["CATRE"] = size_errors(data, path)
+                fit_sep = fit_separation(data, path)
             else:
                 final = evaluate_nocs(raw)
                 table[name] = final.summary()
             per_class[name] = {c: {k: final.summary()["per_class"][c][k] for k in CLASS_KEYS}
                                for c in CATEGORIES if c in final.summary().get("per_class", {})}  # fmt: skip
-        report["sets"][set_name] = {"table": table, "per_class": per_class, "size_rel_err": sizes}
+        report["sets"][set_name] = {
+            "table": table,
+            "per_class": per_class,
+            "size_rel_err": sizes,
+            "fit": fit_sep,
+        }
         md += [f"### {set_name}", "", "| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]
         md += [_row(n, s) for n, s in table.items()]
         md += ["", "Per class, 5°2cm / IoU75 / 2cm:", "", "| | " + " | ".join(CATEGORIES) + " |",
@@ -155,6 +191,13 @@ def main() -> None:
                 for c in CATEGORIES
             ]
             md.append(f"| {name} | " + " | ".join(cells) + " |")
+        if "auc" in fit_sep:
+            fs = fit_sep
+            md += [
+                "",
+                f"Fit score of CATRE's poses: {100 * fs['fit_good']:.1f} % for the {fs['n_good']} within 10° "
+                f"and 2 cm, {100 * fs['fit_bad']:.1f} % for the {fs['n_bad']} others (AUC {fs['auc']:.2f}).",
+            ]
         md.append("")
         print("\n".join(md[-(len(table) + len(per_class) + len(sizes) + 14) :]))
     report["timings"] = timings

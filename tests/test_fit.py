@@ -23,7 +23,7 @@ def test_a_correct_pose_fits_better_than_a_20_degree_wrong_one() -> None:
     obs = (visible * s) @ R.T + t + rng.normal(scale=0.001, size=visible.shape)
     wrong = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(20)) @ R
     good, bad = fit_score(obs, prior, R, t, s), fit_score(obs, prior, wrong, t, s)
-    assert good > 0.9 and bad < good - 0.2
+    assert good > 0.95 and bad < good - 0.1
     # batched: the same numbers, NaN for a non-finite pose
     both = fit_score(
         np.stack([obs, obs]), prior, np.stack([R, R]), np.stack([t, t * np.nan]), np.stack([s, s])

@@ -101,6 +101,8 @@ def print_refine_report(rep: RefineReport) -> None:
             f"({rep.n_failed} objects not refined (no mask / observation failed / diverged): kept at init, "
             "refine_ok=False)"
         )
+    if rep.resumed:
+        print(f"kept the results of {rep.resumed} {unit}(s) written by an earlier run (--resume)")
     if rep.broken:
         print(f"skipped {len(rep.broken)} broken {unit}(s):")
         for fid, msg in list(rep.broken.items())[:20]:

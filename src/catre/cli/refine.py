@@ -44,6 +44,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save N annotated frames in OUT/vis")
     p.add_argument("--seed", type=int, default=0, help="seed of the point sampling (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the results already in --out, refine the frames without one",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     b = p.add_argument_group("BOP (--format bop)")
     b.add_argument("--models", metavar="DIR", help="models directory (models_info.json, obj_XXXXXX.ply)")
@@ -90,6 +95,10 @@ def run(args: argparse.Namespace) -> int:
         "progress": not args.no_progress,
         "overwrite": args.overwrite,
     }
+    if args.resume:
+        if args.format == "bop":
+            raise ValueError("--resume: only for --format nocs (a BOP run writes one results.csv)")
+        common["resume"] = True
     if args.format == "bop":
         if not args.models:
             raise ValueError("--format bop needs --models MODELS_DIR (models_info.json, obj_XXXXXX.ply)")

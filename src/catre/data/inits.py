@@ -491,22 +491,31 @@ def poses_of(objs: Iterable[InitObject]) -> tuple[np.ndarray, np.ndarray, np.nda
     return np.stack([o.R for o in objs]), np.stack([o.t for o in objs]), np.stack([o.s for o in objs])
 
 
-def prepare_output_dir(out: str | os.PathLike[str], overwrite: bool, pattern: str = "results_*.pkl") -> Path:
+def prepare_output_dir(
+    out: str | os.PathLike[str], overwrite: bool, pattern: str = "results_*.pkl", resume: bool = False
+) -> Path:
     """Create the output directory ``out``; one rule for every command that writes results.
 
     A directory that already holds files matching ``pattern`` is refused (a later evaluation
-    would count them with the new ones) unless ``overwrite``, which deletes them first.
+    would count them with the new ones) unless ``overwrite``, which deletes them first, or
+    ``resume``, which keeps them (every file is written atomically, so each one is complete).
 
     Raises:
-        ValueError: ``out`` is a file, or holds earlier results and ``overwrite`` is False.
+        ValueError: ``out`` is a file, holds earlier results and neither flag is set, or both are.
     """
     p = Path(out)
+    if overwrite and resume:
+        raise ValueError("--overwrite and --resume exclude each other")
     if p.exists() and not p.is_dir():
         raise ValueError(f"--out {p} is a file; a directory is needed")
+    if resume:
+        p.mkdir(parents=True, exist_ok=True)
+        return p
     stale = sorted(p.glob(pattern)) if p.is_dir() else []
     if stale and not overwrite:
         raise ValueError(
-            f"--out {p} already holds {len(stale)} {pattern} file(s); pass --overwrite to replace them"
+            f"--out {p} already holds {len(stale)} {pattern} file(s); pass --overwrite to replace "
+            "them (or --resume to keep them and write the rest)"
         )
     for f in stale:
         f.unlink()

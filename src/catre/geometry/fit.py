@@ -1,7 +1,9 @@
 """How well a posed prior explains an observed cloud: the per-object fit score.
 
 The score is the share of observed points that lie within ``tol * ||s||`` (a fraction of the box
-diagonal) of the prior placed at the pose, ``R (s * p) + t``. A refinement that converged on the
+diagonal) of the prior placed at the pose, ``R (s * p) + t``, or within the prior's own point
+spacing when that is coarser (a 256-point prior has points about a centimetre apart on a mug, so
+a point on the surface can be that far from the nearest prior point). A refinement that converged on the
 object scores high; one dragged off by background points, or a wrong pose, scores low, so users
 and the tracker can tell a good refinement from a failed one without ground truth.
 """
@@ -34,7 +36,8 @@ def fit_score(
         prior: (M, 3) or (B, M, 3) prior points, normalised box of side 1.
         R: (3, 3) / (B, 3, 3); t: (3,) / (B, 3); s: (3,) / (B, 3): the pose
             (``x = R (s * p) + t``).
-        tol: distance threshold as a fraction of ``||s||``.
+        tol: distance threshold as a fraction of ``||s||`` (at least the median distance between
+            neighbouring posed prior points).
 
     Returns:
         () or (B,) float in [0, 1]; NaN for an object with no points or a non-finite pose.
@@ -58,6 +61,8 @@ def fit_score(
         if not (len(pts[b]) and np.all(np.isfinite(R[b])) and np.all(np.isfinite(t[b])) and np.all(s[b] > 0)):
             continue
         placed = (pri[b] * s[b]) @ R[b].T + t[b]
-        d, _ = cKDTree(placed).query(pts[b], k=1)
-        out[b] = float(np.mean(d <= tol * np.linalg.norm(s[b])))
+        tree = cKDTree(placed)
+        spacing = float(np.median(tree.query(placed, k=2)[0][:, 1])) if len(placed) > 1 else 0.0
+        d, _ = tree.query(pts[b], k=1)
+        out[b] = float(np.mean(d <= max(tol * np.linalg.norm(s[b]), spacing)))
     return out[0] if single else out

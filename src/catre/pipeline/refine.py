@@ -279,6 +279,7 @@ class RefineReport:
         t_refine: observation + refinement seconds; wall: the whole run's seconds.
         iters, device, precision: the settings used.
         notes: distinct notes (e.g. inits naming instances the frame does not have).
+        resumed: frames whose results an earlier run had written (kept, counted in ``done``).
     """
 
     method: str
@@ -297,6 +298,7 @@ class RefineReport:
     precision: str = "fp32"
     notes: list[str] = field(default_factory=list)
     vis: list[Path] = field(default_factory=list)
+    resumed: int = 0
 
     @property
     def objects_per_s(self) -> float:
@@ -379,6 +381,7 @@ def refine_dataset(
     vis: int = 0,
     progress: bool = True,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> RefineReport:
     """Refine every frame of ``init`` on the NOCS-layout ``data`` and write ``results_*.pkl``.
 
@@ -392,6 +395,9 @@ def refine_dataset(
         vis: save this many annotated frames in ``out/vis``.
         overwrite: replace the ``results_*.pkl`` already in ``out`` (otherwise refused:
             :func:`catre.data.inits.prepare_output_dir`).
+        resume: keep the results already in ``out`` (an interrupted run: files are written
+            atomically) and refine only the frames without one; the files end up identical to
+            an uninterrupted run's. Counted in :attr:`RefineReport.resumed`.
 
     Returns:
         A :class:`RefineReport`. Broken frames are reported there, not raised.
@@ -420,7 +426,7 @@ def refine_dataset(
     names = [output_name(f) for f in frames]
     if len(set(names)) != len(names):
         raise ValueError(f"{init}: several results name the same frame; output names would clash")
-    out_dir = prepare_output_dir(out, overwrite)
+    out_dir = prepare_output_dir(out, overwrite, resume=resume)
     rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
                        device=_device(refiner), precision=_precision(refiner))  # fmt: skip
     info = {
@@ -440,6 +446,10 @@ def refine_dataset(
     tic_all = time.perf_counter()
     for f, name in tqdm(list(zip(frames, names, strict=True)), desc=f"catre refine ({refiner.name})",
                         unit="frame", disable=not progress):  # fmt: skip
+        if resume and (out_dir / name).is_file():
+            rep.resumed += 1
+            rep.done += 1
+            continue
         try:
             frame = read_frame(root, f.frame_id) if root is not None else None
             result, fnotes = _output_result(f, frame)
