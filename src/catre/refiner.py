@@ -246,7 +246,11 @@ class FrameRefiner(abc.ABC):
         seeds = list(object_seeds) if object_seeds is not None else [self.seed] * B
         recrop = self.recrop if recrop is None else bool(recrop)
         remove_plane = self.remove_plane if remove_plane is None else bool(remove_plane)
-        plane = fit_support_plane(depth, K, depth_scale, rng=self.seed) if remove_plane else None
+        plane = None
+        if remove_plane:  # fitted on the pixels outside every mask: an object's face is no table
+            m_all = np.asarray(masks)
+            inside = m_all.any(axis=0) if m_all.ndim == 3 else np.isin(m_all, np.asarray(instance_ids))
+            plane = fit_support_plane(depth, K, depth_scale, rng=self.seed, exclude=inside)
 
         def observe(sel: np.ndarray, t_c: np.ndarray, s_c: np.ndarray) -> Any:
             m = np.asarray(masks)

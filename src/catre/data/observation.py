@@ -398,6 +398,7 @@ def fit_support_plane(
     tol: float = 0.005,
     n_trials: int = 200,
     n_sample: int = 20000,
+    exclude: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """The dominant plane of a depth frame (the table under the objects), by RANSAC.
 
@@ -406,6 +407,8 @@ def fit_support_plane(
         K: (3, 3) camera matrix or :class:`~catre.data.camera.Intrinsics`.
         rng: generator or seed of the random draws (a seed fixes the result).
         tol: inlier distance (metres); n_trials: RANSAC hypotheses; n_sample: pixels used.
+        exclude: (H, W) bool pixels not to fit on (the objects' masks), so that a large flat
+            face of an object is never taken for the table.
 
     Returns:
         ``(4,)`` float64 ``(n, d)`` with ``|n| = 1`` and the camera on the positive side
@@ -413,7 +416,13 @@ def fit_support_plane(
         inliers; None when fewer than 1 % of the valid pixels lie on any plane.
     """
     z = depth_metres(depth, depth_scale)
-    pts, _ = backproject_metres(z, intrinsics_params(K), z > 0)
+    use = z > 0
+    if exclude is not None:
+        ex = np.asarray(exclude, dtype=bool)
+        if ex.shape != z.shape:
+            raise ValueError(f"exclude must have the depth's shape {z.shape}, got {ex.shape}")
+        use &= ~ex
+    pts, _ = backproject_metres(z, intrinsics_params(K), use)
     if len(pts) < 100:
         return None
     g = _as_rng(rng)
