@@ -163,7 +163,8 @@ class FrameRefiner(abc.ABC):
     ) -> RefineResult:
         """Refine one object ``(N, 3)`` or a batch ``(B, N, 3)`` (see :meth:`Refiner.refine`)."""
 
-    def _iters(self, iters: int | float | None) -> int:
+    def resolve_iters(self, iters: int | float | None) -> int:
+        """``iters`` checked (a whole number >= 1), or the refiner's default when None."""
         if iters is None:
             return self.iters
         if isinstance(iters, bool) or int(iters) != iters:
@@ -221,7 +222,7 @@ class FrameRefiner(abc.ABC):
             ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
                 does not raise, it is reported in ``ok`` / ``errors``.
         """
-        iters = self._iters(iters)
+        iters = self.resolve_iters(iters)
         cats = list(categories)
         B = len(cats)
         if B == 0:  # a frame without objects: nothing to observe, nothing to refine
@@ -480,7 +481,7 @@ class Refiner(FrameRefiner):
                 translation (m); ``s``: ``(3,)`` / ``(B, 3)`` initial box size (m).
             iters: iterations (default: the model's, 4).
         """
-        iters = self._iters(iters)
+        iters = self.resolve_iters(iters)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.config.n_obs, self.seed)

@@ -226,7 +226,7 @@ class IcpRefiner(FrameRefiner):
         iters: int | None = None,
     ) -> RefineResult:
         """Align each object's prior to its points: shapes as :meth:`catre.Refiner.refine`."""
-        self._iters(iters)
+        self.resolve_iters(iters)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.n_obs, self.seed)

@@ -448,4 +448,3 @@ def fit_support_plane(
     if d < 0:  # the camera (origin) on the positive side
         n, d = -n, -d
     return np.array([*n, d])
-

@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -210,8 +209,9 @@ def profile_by_name(name: str, multiplier: float = 1.0) -> NoiseProfile | GtNois
 
 
 def object_rng(seed: int, frame_id: str, inst_id: int) -> np.random.Generator:
-    """The generator of one object: seeded by ``(seed, crc32(frame_id), inst_id)``."""
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(frame_id.encode()), int(inst_id)])
+    """The generator of one object: seeded by :func:`catre.data.inits.object_seed`
+    ``(seed, crc32(frame_id), inst_id)``."""
+    return np.random.default_rng(object_seed(seed, frame_id, inst_id))
 
 
 # ----------------------------------------------------------------------------- per-object draws

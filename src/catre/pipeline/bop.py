@@ -131,7 +131,7 @@ def refine_bop(
         raise ValueError(f"prior must be 'instance' or 'category', got {prior!r}")
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
-    iters = refiner._iters(iters)
+    iters = refiner.resolve_iters(iters)
     split, models_dir = Path(data), Path(models)
     if not split.is_dir():
         raise FileNotFoundError(f"--data directory not found: {split}")

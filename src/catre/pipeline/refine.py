@@ -114,28 +114,22 @@ def _make(
 ) -> FrameRefiner:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "catre" and n_obs is not None:
+        raise ValueError("n_obs is the CATRE model's own; it can only be set for the baselines")
+    if method == "none":  # observes nothing: no weights to load
+        return NoRefiner(n_obs=n_obs or 1024, seed=seed)
+    if model is None and (method == "catre" or n_obs is None):
+        from ..model.pretrained import load_pretrained
+
+        model = load_pretrained()
     if method == "catre":
-        if n_obs is not None:
-            raise ValueError("n_obs is the CATRE model's own; it can only be set for the baselines")
-        if model is None:
-            from ..model.pretrained import load_pretrained
-
-            model = load_pretrained()
-        return Refiner(model, device=device, precision=precision, seed=seed)
-    if n_obs is None:
-        if model is None:
-            from ..model.pretrained import load_pretrained
-
-            model = load_pretrained()
-        n_obs = model.config.n_obs
-    if method == "none":
-        return NoRefiner(n_obs=n_obs, seed=seed)
+        return Refiner(model, device=device, precision=precision, seed=seed)  # type: ignore[arg-type]
     return IcpRefiner(
         icp_method,  # type: ignore[arg-type]
         direction=icp_direction,  # type: ignore[arg-type]
         max_distance=icp_max_distance,
         max_iter=icp_max_iter,
-        n_obs=n_obs,
+        n_obs=n_obs or model.config.n_obs,  # type: ignore[union-attr]
         seed=seed,
     )
 
@@ -413,7 +407,7 @@ def refine_dataset(
 
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
-    iters = refiner._iters(iters)
+    iters = refiner.resolve_iters(iters)
     root = Path(data) if data is not None else None
     if root is not None and not root.is_dir():
         raise FileNotFoundError(f"data directory not found: {root}")

@@ -177,7 +177,7 @@ def track_sequences(
         raise ValueError(f"jitter must be 'captra' or 'none', got {jitter!r}")
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
-    iters = refiner._iters(iters)
+    iters = refiner.resolve_iters(iters)
     root, seqs = sequences(data)
     rep = TrackRunReport(Path(out), sequences=len(seqs))
     by_key = None
