@@ -177,6 +177,28 @@ def test_refine_cli_results(dataset: tuple[Path, Path, Path], tmp_path: Path, ca
     assert (rep.iou_aps[:6][~present] == 0).all()  # no gt and no prediction: AP 0
 
 
+def test_eval_warns_on_a_partial_run_and_refuses_a_frame_twice(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    data, init_dir, _ = dataset
+    out = tmp_path / "out"
+    assert main(["refine", "--data", str(data), "--init", str(init_dir), "--out", str(out), *SMALL]) == 0
+    capsys.readouterr()
+    assert main(["eval", "nocs", str(out)]) == 0
+    assert "warning" not in capsys.readouterr().err
+    files = sorted(out.glob("results_*.pkl"))
+    assert len(files) >= 2
+    files[0].unlink()  # a run stopped before its first frame was written
+    assert main(["eval", "nocs", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {out} has no results for 1 of the {len(files)} frames of {init_dir}" in err
+    assert files[0].name in err
+    shutil.copy(files[1], out / "results_copy.pkl")  # the same frame under a second name
+    assert main(["eval", "nocs", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "is already in" in err and "results_copy.pkl" in err and files[1].name in err
+
+
 def test_refine_cli_failed_object_keeps_init(
     dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
 ) -> None:

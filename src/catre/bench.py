@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .checks import check_count, check_device
 from .model.catre import CATRE, Pose
 from .model.config import CatreConfig
 from .refiner import Precision, Refiner
@@ -291,7 +292,12 @@ def run_benchmark(
     reference stays eager.
     """
     say = progress or (lambda _msg: None)
-    dev = torch.device(device)
+    dev = check_device(device)
+    for name, v in (("iters", iters), ("repeats", repeats)):
+        check_count(v, name)
+    check_count(warmup, "warmup", 0)
+    for b in batches:
+        check_count(b, "batches")
     threads = threads or torch.get_num_threads()
     cfg = net.config
     res = BenchResult(

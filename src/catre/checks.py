@@ -108,9 +108,11 @@ def check_pose(R: Any, t: Any, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarr
     if B == 0:
         raise ValueError("R is an empty batch")
     if t.shape != (B, 3):
-        raise ValueError(f"t must have shape {(3,) if single else (B, 3)} to match R, got {t.shape}")
+        want = "(3,)" if single else f"(B, 3) = ({B}, 3), one row per rotation in R"
+        raise ValueError(f"t must have shape {want}, got {t.shape}")
     if s.shape != (B, 3):
-        raise ValueError(f"s must have shape {(3,) if single else (B, 3)} to match R, got {s.shape}")
+        want = "(3,)" if single else f"(B, 3) = ({B}, 3), one row per rotation in R"
+        raise ValueError(f"s must have shape {want}, got {s.shape}")
     check_rotations(R, "R")
     bad = np.flatnonzero((s <= 0).any(axis=1))
     if len(bad):
@@ -160,3 +162,19 @@ def check_vec3(x: Any, name: str) -> np.ndarray:
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{name} contains NaN or inf")
     return v
+
+
+def check_device(device: str | torch.device, name: str = "device") -> torch.device:
+    """``torch.device(device)`` with a ``ValueError`` naming the argument for a bad string."""
+    try:
+        return torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"{name} must be 'cpu', 'cuda' or 'cuda:N', got {device!r} ({exc})") from None
+
+
+def check_count(value: Any, name: str, minimum: int = 1) -> int:
+    """A whole number ``>= minimum`` (bools refused), else a ``ValueError`` naming ``name``."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < minimum:
+        raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    return int(value)

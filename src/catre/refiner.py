@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .checks import MAX_DISTANCE, as_finite_array, check_pose
+from .checks import MAX_DISTANCE, as_finite_array, check_device, check_pose
 from .data.camera import Intrinsics
 from .data.observation import FailReason, fit_support_plane, observe_frame, sample_points
 from .data.priors import bundled_prior, resolve_prior
@@ -244,6 +244,14 @@ class FrameRefiner(abc.ABC):
             raise ValueError(f"R, t, s must hold one pose per category ({B}), got {len(R0)}")
         if object_seeds is not None and len(object_seeds) != B:
             raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
+        m_shape = np.shape(masks)
+        if instance_ids is not None and np.shape(instance_ids) != (B,):
+            got = np.shape(instance_ids)
+            raise ValueError(f"instance_ids must hold one id per object ({B}), got shape {got}")
+        if len(m_shape) == 3 and m_shape[0] != B:
+            raise ValueError(f"masks holds {m_shape[0]} masks for {B} objects")
+        if isinstance(min_points, bool) or not isinstance(min_points, (int, np.integer)) or min_points < 1:
+            raise ValueError(f"min_points must be a whole number >= 1, got {min_points!r}")
         seeds = list(object_seeds) if object_seeds is not None else [self.seed] * B
         recrop = self.recrop if recrop is None else bool(recrop)
         remove_plane = self.remove_plane if remove_plane is None else bool(remove_plane)
@@ -401,7 +409,7 @@ class Refiner(FrameRefiner):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         if chunk_size is not None and chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-        self.device = torch.device(device)
+        self.device = check_device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError("device='cuda' was requested but CUDA is not available")
         if not isinstance(model, CATRE):

@@ -23,9 +23,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
+from catre.data.inits import missing_results
 from catre.data.io import atomic_write_text
 from catre.data.results import read_raw_results as load_raw_results
 
@@ -90,6 +92,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         labels = [Path(args.results).name]
     sets = [load_raw_results(p) for p in paths]
+    for p in paths:
+        gap = missing_results(p)
+        if gap is not None:
+            init, n, missing = gap
+            print(f"warning: {p} has no results for {len(missing)} of the {n} frames of {init} "
+                  f"(e.g. {', '.join(missing[:3])}): an unfinished run? `catre refine --resume` "
+                  "completes it; the scores below cover the frames present", file=sys.stderr)  # fmt: skip
     evaluate = evaluate_curves if args.plot_dir else evaluate_nocs
     reports = [evaluate(r, variant=args.variant) for r in sets]
 

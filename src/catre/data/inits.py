@@ -53,6 +53,7 @@ __all__ = [
     "init_masks",
     "mask_box",
     "match_nearest",
+    "missing_results",
     "object_seed",
     "output_name",
     "poses_of",
@@ -287,6 +288,30 @@ def read_inits(path: str | os.PathLike[str]) -> list[InitFrame]:
             raise ValueError(f"{p}: frame {f.frame_id!r} is given twice (also as {seen[key]!r})")
         seen[key] = f.frame_id
     return frames
+
+
+def missing_results(path: str | os.PathLike[str]) -> tuple[Path, int, list[str]] | None:
+    """Frames that a ``catre refine`` output folder lacks, relative to the init file it names.
+
+    Every results file that ``catre refine`` writes records its init file
+    (``refine_info["init"]``); a run killed or stopped midway leaves fewer files than that init
+    has frames. Returns ``(init path, frames in the init, missing results file names)``, or None
+    when nothing is missing, ``path`` is not such a folder or the init file is not found.
+    """
+    from .io import load_pickle
+
+    p = Path(path)
+    files = sorted(p.glob("results_*.pkl")) if p.is_dir() else []
+    if not files:
+        return None
+    first = load_pickle(files[0])
+    info = first.get("refine_info") if isinstance(first, Mapping) else None
+    init = Path(str(info["init"])) if isinstance(info, Mapping) and "init" in info else None
+    if init is None or not init.exists():
+        return None
+    expected = {output_name(f) for f in read_inits(init)}
+    missing = sorted(expected - {f.name for f in files})
+    return (init, len(expected), missing) if missing else None
 
 
 def read_bop_inits(

@@ -543,10 +543,16 @@ def read_raw_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     else:
         raise FileNotFoundError(f"results path not found: {p}")
     out: list[dict[str, Any]] = []
+    seen: dict[str, Path] = {}
     for f in files:
         d = load_pickle(f)
         items = d if isinstance(d, list) else [d]
         for item in items:
             result_from_dict(item, f)  # raises ValueError naming the file
+            frame = item.get("image_path")
+            if isinstance(frame, str):  # one frame scored twice would count its objects twice
+                if frame in seen:
+                    raise ValueError(f"{f}: frame {frame!r} is already in {seen[frame]}; one entry per frame")
+                seen[frame] = f
             out.append(item)
     return out

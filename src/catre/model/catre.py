@@ -80,7 +80,7 @@ class CATRE(nn.Module):
             single=cfg.rot_head == "single",
         )
         ts_in = cfg.feature_dim * (2 if cfg.ts_prior_feature else 1) + (3 if cfg.ts_init_size else 0)
-        self.ts_head = TSHead(ts_in, cfg.feat_dim, cfg.gn_groups)
+        self.ts_head = TSHead(ts_in, cfg.feat_dim, cfg.gn_groups, n_size=3 if cfg.ts_init_size else 0)
         init_head_weights(self.rot_head)
         init_head_weights(self.ts_head)
         nn.init.normal_(self.ts_head.fc_t.weight, std=0.01)

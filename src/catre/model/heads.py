@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -106,10 +108,18 @@ class RotHead(nn.Module):
 
 
 class TSHead(nn.Module):
-    """MLP on the pooled feature (+ s_init): ``x: (B, in_dim) -> (t_delta (B, 3), s_delta (B, 3))``."""
+    """MLP on the pooled feature (+ s_init): ``x: (B, in_dim) -> (t_delta (B, 3), s_delta (B, 3))``.
 
-    def __init__(self, in_dim: int, feat_dim: int = 256, gn_groups: int = 32) -> None:
+    ``n_size``: how many of the last input columns are ``s_init`` (3, or 0 without it). See
+    :meth:`set_size_gain` for the training-time gain on those columns.
+    """
+
+    def __init__(self, in_dim: int, feat_dim: int = 256, gn_groups: int = 32, n_size: int = 3) -> None:
         super().__init__()
+        self.n_size = n_size
+        self.size_gain = 1.0
+        self.register_state_dict_post_hook(_fold_size_gain)
+        self.register_load_state_dict_pre_hook(_unfold_size_gain)
         self.linears = nn.ModuleList(
             [
                 nn.Linear(in_dim, feat_dim),
@@ -123,10 +133,49 @@ class TSHead(nn.Module):
         self.fc_t = nn.Linear(feat_dim, 3)
         self.fc_s = nn.Linear(feat_dim, 3)
 
+    def set_size_gain(self, gain: float) -> None:
+        """Feed ``gain * s_init`` instead of ``s_init``, keeping the function unchanged.
+
+        In metres ``s_init`` (~0.1) is about 100x smaller than the pooled features, so its
+        first-layer weights must grow ~100x before the head can subtract it from the size it reads
+        off the cloud; at lr 1e-4 that takes longer than any training here and the size deltas
+        stay near zero (MODEL_CARD.md, "Why the size was not refined"). With a gain the in-memory
+        weights of those columns are divided by it; :meth:`state_dict` multiplies them back, so
+        every file holds the paper's parametrization and loading divides again.
+        """
+        gain = float(gain)
+        if not (math.isfinite(gain) and gain > 0):
+            raise ValueError(f"size gain must be a positive finite number, got {gain}")
+        if self.n_size:
+            with torch.no_grad():
+                self.linears[0].weight[:, -self.n_size :] *= self.size_gain / gain
+        self.size_gain = gain
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.size_gain != 1.0 and self.n_size:
+            x = torch.cat([x[:, : -self.n_size], x[:, -self.n_size :] * self.size_gain], dim=1)
         for layer in self.linears:
             x = layer(x)
         return self.fc_t(x), self.fc_s(x)
+
+
+def _fold_size_gain(module: TSHead, state: dict, prefix: str, local_metadata: dict) -> None:
+    # state_dict post-hook: the saved weight is the paper's (s_init in metres); a new tensor,
+    # since the state dict's entries share storage with the parameters.
+    key = prefix + "linears.0.weight"
+    if module.size_gain != 1.0 and module.n_size and key in state:
+        w = state[key].clone()
+        w[:, -module.n_size :] *= module.size_gain
+        state[key] = w
+
+
+def _unfold_size_gain(module: TSHead, state: dict, prefix: str, *args) -> None:
+    # load_state_dict pre-hook: the inverse of _fold_size_gain.
+    key = prefix + "linears.0.weight"
+    if module.size_gain != 1.0 and module.n_size and key in state:
+        w = state[key].clone()
+        w[:, -module.n_size :] /= module.size_gain
+        state[key] = w
 
 
 def init_head_weights(module: nn.Module, std: float = 0.001) -> None:

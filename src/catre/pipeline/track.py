@@ -191,6 +191,7 @@ def track_sequences(
     prepare_output_dir(rep.out, overwrite)
 
     written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
+    Tracker(refiner, iters, min_points=min_points, max_step=max_step)  # bad arguments fail before any work
     bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
     for scene, fids in seqs.items():
         tracker = Tracker(refiner, iters, min_points=min_points, max_step=max_step)

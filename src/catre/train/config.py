@@ -17,6 +17,9 @@ class ModelSection:
     name: str = "catre"  # a name from catre.MODEL_CONFIGS
     overrides: dict[str, Any] = field(default_factory=dict)  # CatreConfig fields
     init: str | None = None  # start from this catre checkpoint (weights only)
+    # Training-time gain on the TS-Head's s_init input (TSHead.set_size_gain); the network's
+    # function and every saved state dict are unchanged. 1 = the paper.
+    ts_size_gain: float = 1.0
 
 
 @dataclass

@@ -29,6 +29,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
 
+from ..checks import check_device
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
 from ..model.catre import CATRE, Pose
 from ..model.checkpoint import TRAIN_STATE_FORMAT, atomic_save, load_checkpoint, read_torch_file
@@ -249,7 +250,7 @@ class Trainer:
         on_step: Callable[[int, dict[str, float]], None] | None = None,
     ) -> None:
         self.cfg = cfg
-        self.device = torch.device(device)
+        self.device = check_device(device)
         self.dist = init_distributed(self.device)
         self.resume = resume
         self.max_minutes = max_minutes
@@ -280,6 +281,7 @@ class Trainer:
         torch.manual_seed(o.seed)
         model_cfg = get_config(cfg.model.name, **cfg.model.overrides)
         net = CATRE(model_cfg).to(dev)
+        net.ts_head.set_size_gain(cfg.model.ts_size_gain)
         if cfg.model.init:
             init_net, _ = load_checkpoint(cfg.model.init)
             net.load_state_dict(init_net.state_dict())
@@ -361,7 +363,7 @@ class Trainer:
                 opt.step()
                 sched.step()
                 step += 1
-                metrics = {"loss": float(loss), "lr": sched.get_last_lr()[0], "iters": float(iters)}
+                metrics = {"loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "iters": float(iters)}
                 metrics.update({k: float(v) for k, v in aux["terms"].items()})
                 if d.main:
                     self._log_step(writer, step, metrics, aux, batch, cfg.log.log_every_steps)
