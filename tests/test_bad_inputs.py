@@ -598,3 +598,8 @@ def test_cli_bad_input(name: str, cli_files: dict[str, str], capsys: pytest.Capt
     assert re.search(pattern, lines[-1]), f"{name}: {lines[-1]}"
     assert "Traceback" not in err
     assert not Path(cli_files["marker"]).exists(), "a data file ran code"
+
+
+def test_cli_pretrained_name_unknown(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo", "--pretrained", "catre_nope"]) == 1
+    assert "unknown pretrained model 'catre_nope'" in capsys.readouterr().err

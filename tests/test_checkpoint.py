@@ -188,3 +188,15 @@ def test_shipped_weights_load_and_are_checksum_verified(monkeypatch):
         catre.Refiner.from_pretrained()
     with pytest.raises(ValueError, match="unknown pretrained model"):
         catre.Refiner.from_pretrained("nope")
+
+
+def test_every_registry_entry_loads_with_its_checksum():
+    from catre.model import pretrained
+
+    digests = set()
+    for name in pretrained.list_pretrained():
+        entry = pretrained.REGISTRY[name]
+        net = pretrained.load_pretrained(name)  # verifies the SHA-256
+        assert net.config.n_obs == 256, name
+        digests.add(entry.sha256)
+    assert len(digests) == len(pretrained.list_pretrained())  # no two names for one file

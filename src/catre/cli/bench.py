@@ -37,8 +37,11 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         net = load_model(args)
-        weights = args.ckpt or args.official or ("random" if args.random_weights else "shipped pretrained")
+        named = args.pretrained or "shipped"
+        weights = args.ckpt or args.official or ("random" if args.random_weights else named)
     except ValueError as exc:  # no shipped weights in this version: time random weights instead
+        if args.pretrained:  # a name the user gave that is not shipped
+            raise
         from catre.model import build_model
 
         print(f"note: {exc}; timing random weights", file=sys.stderr)

@@ -17,6 +17,11 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     src.add_argument("--ckpt", metavar="PT", help="a catre checkpoint (catre train / convert-official)")
     src.add_argument("--official", metavar="PTH", help="the released CATRE checkpoint")
     src.add_argument("--random-weights", action="store_true", help="an untrained network (testing only)")
+    src.add_argument(
+        "--pretrained",
+        metavar="NAME",
+        help="shipped weights by name (default catre_synth_256; catre_synth_256_stage4: previous release)",
+    )
     g.add_argument("--config", default="catre", help="model config for --random-weights (default: catre)")
 
 
@@ -30,7 +35,7 @@ def load_model(args: argparse.Namespace) -> CATRE:
         return load_official(args.official)
     if getattr(args, "random_weights", False):
         return build_model(args.config).eval()
-    return load_pretrained()
+    return load_pretrained(getattr(args, "pretrained", None))
 
 
 def add_icp_args(p: argparse.ArgumentParser, prefix: str = "icp-") -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_model_args
+from .common import add_model_args, add_observation_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--clouds", metavar="PNG", help="also plot the focalized clouds of the first object")
     add_model_args(p)
+    add_observation_args(p)
     p.set_defaults(func=run)
 
 
@@ -44,8 +45,9 @@ def demo_model(args: argparse.Namespace) -> tuple[Any, str]:
 
     from .common import load_model
 
-    if args.ckpt or args.official or args.random_weights:
-        kind = "checkpoint" if args.ckpt else "official" if args.official else "random"
+    if args.ckpt or args.official or args.random_weights or args.pretrained:
+        kinds = (("checkpoint", args.ckpt), ("official", args.official), ("random", args.random_weights))
+        kind = next((k for k, v in kinds if v), args.pretrained)
         return load_model(args), kind
     try:
         return load_pretrained(), "shipped"
@@ -65,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out must name a .png or .jpg image, got {args.out!r}")
     model, kind = demo_model(args)
     ref = catre.Refiner(model, precision=args.precision, seed=args.seed)
+    ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
     rep = run_demo(ref, scene=args.scene, seed=args.seed, categories=args.category, iters=args.iters)
     out = rep.result
     names = rep.names

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_model_args
+from .common import add_model_args, add_observation_args
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -49,6 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(p)
+    add_observation_args(p)
     p.set_defaults(func=run)
 
 
@@ -62,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed)
+    ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
                           progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip

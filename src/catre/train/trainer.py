@@ -364,7 +364,7 @@ class Trainer:
                 sched.step()
                 step += 1
                 metrics = {"loss": float(loss.detach()), "lr": sched.get_last_lr()[0], "iters": float(iters)}
-                metrics.update({k: float(v) for k, v in aux["terms"].items()})
+                metrics.update({k: float(v.detach()) for k, v in aux["terms"].items()})
                 if d.main:
                     self._log_step(writer, step, metrics, aux, batch, cfg.log.log_every_steps)
                     bar.update(1)
