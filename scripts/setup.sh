@@ -11,10 +11,14 @@ if ! "$PY" -c "import torch" >/dev/null 2>&1; then
   echo "setup: installing torch==2.13.0 (CPU build)"
   "$PY" -m pip install --quiet "torch==2.13.0"
 fi
-# --prefer-binary: a wheel, never a compile (fpsample's newest release has no wheel for every
-# Python; its older wheel gives the same samples)
-echo "setup: installing catre and its development tools (pip install -e '.[dev]')"
-"$PY" -m pip install --quiet --prefer-binary -e ".[dev]"
+# --only-binary: wheels only, nothing is compiled (fpsample's newest release has no wheel for every
+# Python; its older wheel gives the same samples). Should a dependency ever lack a wheel for this
+# Python, say so and allow a source build rather than fail.
+echo "setup: installing catre and its development tools (pip install -e '.[dev]', wheels only)"
+if ! "$PY" -m pip install --quiet --only-binary=:all: -e ".[dev]"; then
+  echo "setup: a dependency has no wheel for this Python; retrying with source builds allowed"
+  "$PY" -m pip install --quiet --prefer-binary -e ".[dev]"
+fi
 
 # The ICP baseline's Open3D (CPU wheel) and the libusb it links against; optional: without
 # them `catre baseline icp` says how to install them and its tests skip.
