@@ -12,7 +12,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .checks import MAX_DISTANCE, as_finite_array, check_device, check_pose
+from .checks import MAX_DISTANCE, as_finite_array, check_count, check_device, check_pose
 from .data.camera import Intrinsics
 from .data.observation import FailReason, fit_support_plane, observe_frame, sample_points
 from .data.priors import bundled_prior, resolve_prior
@@ -250,8 +250,7 @@ class FrameRefiner(abc.ABC):
             raise ValueError(f"instance_ids must hold one id per object ({B}), got shape {got}")
         if len(m_shape) == 3 and m_shape[0] != B:
             raise ValueError(f"masks holds {m_shape[0]} masks for {B} objects")
-        if isinstance(min_points, bool) or not isinstance(min_points, (int, np.integer)) or min_points < 1:
-            raise ValueError(f"min_points must be a whole number >= 1, got {min_points!r}")
+        check_count(min_points, "min_points")
         seeds = list(object_seeds) if object_seeds is not None else [self.seed] * B
         recrop = self.recrop if recrop is None else bool(recrop)
         remove_plane = self.remove_plane if remove_plane is None else bool(remove_plane)

@@ -159,23 +159,23 @@ class TSHead(nn.Module):
         return self.fc_t(x), self.fc_s(x)
 
 
-def _fold_size_gain(module: TSHead, state: dict, prefix: str, local_metadata: dict) -> None:
-    # state_dict post-hook: the saved weight is the paper's (s_init in metres); a new tensor,
-    # since the state dict's entries share storage with the parameters.
+def _scale_size_columns(module: TSHead, state: dict, prefix: str, factor: float) -> None:
+    # A new tensor: the state dict's entries share storage with the parameters.
     key = prefix + "linears.0.weight"
-    if module.size_gain != 1.0 and module.n_size and key in state:
+    if factor != 1.0 and module.n_size and key in state:
         w = state[key].clone()
-        w[:, -module.n_size :] *= module.size_gain
+        w[:, -module.n_size :] *= factor
         state[key] = w
+
+
+def _fold_size_gain(module: TSHead, state: dict, prefix: str, local_metadata: dict) -> None:
+    # state_dict post-hook: the saved weight is the paper's (s_init in metres).
+    _scale_size_columns(module, state, prefix, module.size_gain)
 
 
 def _unfold_size_gain(module: TSHead, state: dict, prefix: str, *args) -> None:
     # load_state_dict pre-hook: the inverse of _fold_size_gain.
-    key = prefix + "linears.0.weight"
-    if module.size_gain != 1.0 and module.n_size and key in state:
-        w = state[key].clone()
-        w[:, -module.n_size :] /= module.size_gain
-        state[key] = w
+    _scale_size_columns(module, state, prefix, 1.0 / module.size_gain)
 
 
 def init_head_weights(module: nn.Module, std: float = 0.001) -> None:
