@@ -24,6 +24,8 @@ def identity_model(config: str = "catre_256") -> CATRE:
             b.conv_p.weight.fill_(1.0 / n)
             b.conv_p.bias.zero_()
         for fc in (model.ts_head.fc_t, model.ts_head.fc_s):
+            if fc is None:  # the instance-level T-Head has no size output
+                continue
             fc.weight.zero_()
             fc.bias.zero_()
     return model

@@ -500,9 +500,14 @@ CLI_CASES: dict[str, tuple[Callable[[dict[str, str]], list[str]], int, str]] = {
         r"multiplier",
     ),
     "perturb_profile_unknown": (
-        lambda f: ["perturb", "--data", f["data"], "--profile", "posecnn", "--out", f["root"] + "/p5"],
+        lambda f: ["perturb", "--data", f["data"], "--profile", "posenet9", "--out", f["root"] + "/p5"],
         2,
         r"argument --profile: invalid choice",
+    ),
+    "perturb_bop_profile_on_nocs": (
+        lambda f: ["perturb", "--data", f["data"], "--profile", "posecnn", "--out", f["root"] + "/p5b"],
+        1,
+        r"--profile posecnn needs --format bop",
     ),
     "track_init_missing": (
         lambda f: [

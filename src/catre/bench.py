@@ -61,8 +61,8 @@ def network_flops(cfg: CatreConfig, layout: str = "reference") -> float:
     for out in branches:
         first = N * (g + p) * f if layout == "reference" else N * p * f + 2 * g * f
         rot += first + N * f * f + N * f * out + N * out
-    ts_in = (g + p) * (2 if cfg.ts_prior_feature else 1) + 3
-    ts = ts_in * f + f * f + 2 * f * 3
+    ts_in = (g + p) * (2 if cfg.ts_prior_feature else 1) + (3 if cfg.ts_init_size else 0)
+    ts = ts_in * f + f * f + (1 if cfg.instance else 2) * f * 3  # the instance T-Head has no fc_s
     return 2.0 * (enc + rot + ts)
 
 

@@ -21,6 +21,7 @@ __all__ = [
     "MIN_SIZE",
     "ROTATION_ATOL",
     "as_finite_array",
+    "check_model_points",
     "check_points",
     "check_pose",
     "check_rotations",
@@ -178,3 +179,35 @@ def check_count(value: Any, name: str, minimum: int = 1) -> int:
     if not ok or value < minimum:
         raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
     return int(value)
+
+
+def check_model_points(model_points: Any, B: int, min_points: int = 8, name: str = "prior") -> np.ndarray:
+    """Instance-level model points ``(M, 3)`` / ``(B, M, 3)`` (metres, model frame) checked and
+    returned as ``(B, M, 3)`` float64 (one model broadcast to the B objects).
+
+    Raises:
+        ValueError: naming ``name``: NaN/inf, a wrong shape, fewer than ``min_points`` points,
+            coordinates beyond :data:`MAX_DISTANCE` or a box side outside [:data:`MIN_SIZE`,
+            :data:`MAX_SIZE`] (not metres, or a degenerate model).
+    """
+    m = as_finite_array(model_points, name)
+    m = m[None] if m.ndim == 2 else m
+    if m.ndim != 3 or m.shape[-1] != 3:
+        raise ValueError(f"{name} (model points) must have shape (M, 3) or (B, M, 3), got {m.shape}")
+    if m.shape[1] < min_points:
+        n = m.shape[1]
+        raise ValueError(f"{name} has {n} model point(s) per object; at least {min_points} are needed")
+    if np.abs(m).max() > MAX_DISTANCE:
+        far = np.abs(m).max()
+        raise ValueError(f"{name}: model points reach {far:.4g} m from the model origin: give them in metres")
+    sides = np.ptp(m, axis=1)  # (B, 3): the model's box
+    bad = np.flatnonzero(np.any((sides < MIN_SIZE) | (sides > MAX_SIZE), axis=1))
+    if len(bad):
+        side = [round(float(v), 6) for v in sides[bad[0]]]
+        raise ValueError(
+            f"{name}: the box of model {int(bad[0])} has sides {side} m; each must be between "
+            f"{MIN_SIZE:g} and {MAX_SIZE:g} m (a degenerate model, or not metres)"
+        )
+    if len(m) == 1 and B > 1:
+        m = np.broadcast_to(m, (B, *m.shape[1:]))
+    return np.asarray(m, dtype=np.float64)

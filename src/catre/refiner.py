@@ -12,10 +12,11 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from .checks import MAX_DISTANCE, as_finite_array, check_count, check_device, check_pose
+from .checks import MAX_DISTANCE, as_finite_array, check_count, check_device, check_model_points, check_pose
 from .data.camera import Intrinsics
 from .data.observation import FailReason, fit_support_plane, observe_frame, sample_points
-from .data.priors import bundled_prior, resolve_prior
+from .data.priors import bundled_prior, instance_prior, resolve_prior
+from .geometry.boxes import model_box
 from .geometry.fit import fit_score
 from .model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from .model.checkpoint import load_checkpoint, load_official
@@ -143,6 +144,8 @@ class FrameRefiner(abc.ABC):
     """
 
     name: str = "refiner"
+    #: instance level: the prior is each object's own model (metres, any origin), no size input
+    instance: bool = False
     #: observation switches (the robustness ablations); :meth:`refine_frame` can override them
     recrop: bool = False
     remove_plane: bool = False
@@ -158,10 +161,29 @@ class FrameRefiner(abc.ABC):
         prior: ArrayLike | str | Sequence[str],
         R: ArrayLike,
         t: ArrayLike,
-        s: ArrayLike,
+        s: ArrayLike | None = None,
         iters: int | None = None,
     ) -> RefineResult:
         """Refine one object ``(N, 3)`` or a batch ``(B, N, 3)`` (see :meth:`Refiner.refine`)."""
+
+    def check_level(self, prior: Any, s: Any) -> None:
+        """Refuse a prior or size that does not fit the refiner's level (category / instance)."""
+        names = isinstance(prior, str) or (
+            isinstance(prior, (list, tuple)) and len(prior) > 0 and all(isinstance(p, str) for p in prior)
+        )
+        if self.instance:
+            if s is not None:
+                raise ValueError(
+                    f"s: {self.name} is an instance-level refiner, which has no size input; omit s "
+                    "(the result's s is the box of the given model points)"
+                )
+            if names or prior is None:
+                raise ValueError(
+                    f"prior: {self.name} is an instance-level refiner; give the object's model points "
+                    "(M, 3) or (B, M, 3) in metres, not a category prior"
+                )
+        elif s is None:
+            raise ValueError(f"s: {self.name} is a category-level refiner and needs the initial box size")
 
     def resolve_iters(self, iters: int | float | None) -> int:
         """``iters`` checked (a whole number >= 1), or the refiner's default when None."""
@@ -181,7 +203,7 @@ class FrameRefiner(abc.ABC):
         categories: Sequence[str],
         R: ArrayLike,
         t: ArrayLike,
-        s: ArrayLike,
+        s: ArrayLike | None,
         iters: int | None = None,
         depth_scale: float = 1000.0,
         instance_ids: Sequence[int] | np.ndarray | None = None,
@@ -203,10 +225,13 @@ class FrameRefiner(abc.ABC):
             K: (3, 3) camera matrix or :class:`~catre.data.camera.Intrinsics`.
             masks: (B, H, W) bool masks, or an (H, W) integer instance image with ``instance_ids``.
             categories: B category names (the bundled priors), unless ``prior`` is given.
-            R: (B, 3, 3) initial rotations; ``t``: (B, 3) translations (m); ``s``: (B, 3) sizes (m).
+            R: (B, 3, 3) initial rotations; ``t``: (B, 3) translations (m); ``s``: (B, 3) sizes (m),
+                None for an instance-level refiner (the box of each model, which ``prior`` gives).
             iters: iterations (default: the model's).
             instance_ids: (B,) value of each object in an (H, W) instance image.
-            prior: optional ``(M, 3)`` / ``(B, M, 3)`` prior points instead of the bundled ones.
+            prior: optional ``(M, 3)`` / ``(B, M, 3)`` prior points instead of the bundled ones;
+                for an instance-level refiner, required: each object's model points in metres in
+                the frame that ``R, t`` place (the ball is centred on the model's box).
             min_points: objects with fewer observed points than this are not refined (failed).
             ball: ball sampling on (off only for the ablation).
             object_seeds: B seed entropies, one per object (e.g.
@@ -239,9 +264,16 @@ class FrameRefiner(abc.ABC):
                 (e33, e3, e3),
                 np.zeros((0, self.n_obs, 3), np.float32),
             )
+        self.check_level(prior if self.instance else cats, s)
+        if self.instance:
+            models = check_model_points(prior, np.shape(R)[0] if np.ndim(R) == 3 else 1)
+            centre, size = model_box(models)
+            s = size
         R0, t0, s0, single = check_pose(R, t, s)
         if single or len(R0) != B:
             raise ValueError(f"R, t, s must hold one pose per category ({B}), got {len(R0)}")
+        if self.instance and len(models) != B:
+            raise ValueError(f"prior holds {len(models)} model(s) for {B} objects")
         if object_seeds is not None and len(object_seeds) != B:
             raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
         m_shape = np.shape(masks)
@@ -260,8 +292,10 @@ class FrameRefiner(abc.ABC):
             inside = m_all.any(axis=0) if m_all.ndim == 3 else np.isin(m_all, np.asarray(instance_ids))
             plane = fit_support_plane(depth, K, depth_scale, rng=self.seed, exclude=inside)
 
-        def observe(sel: np.ndarray, t_c: np.ndarray, s_c: np.ndarray) -> Any:
+        def observe(sel: np.ndarray, R_c: np.ndarray, t_c: np.ndarray, s_c: np.ndarray) -> Any:
             m = np.asarray(masks)
+            if self.instance:  # the ball is centred on the model's box, wherever its origin is
+                t_c = t_c + np.einsum("bij,bj->bi", R_c, centre[sel])
             return observe_frame(
                 depth,
                 K,
@@ -276,7 +310,7 @@ class FrameRefiner(abc.ABC):
                 plane=plane,
             )
 
-        obs = observe(np.arange(B), t0, s0)
+        obs = observe(np.arange(B), R0, t0, s0)
         ok = obs.ok.copy()
         errors = list(obs.errors)
         reasons = list(obs.reasons)
@@ -284,7 +318,7 @@ class FrameRefiner(abc.ABC):
             ok[b] = False
             errors[b] = f"only {int(obs.n_valid[b])} observed point(s); at least {min_points} are needed"
             reasons[b] = FailReason.TOO_FEW_POINTS
-        pri = self._prepare_prior(prior if prior is not None else cats, B)
+        pri = models if self.instance else self._prepare_prior(prior if prior is not None else cats, B)
 
         hist_R = np.broadcast_to(R0.astype(np.float32), (iters, B, 3, 3)).copy()
         hist_t = np.broadcast_to(t0.astype(np.float32), (iters, B, 3)).copy()
@@ -296,7 +330,8 @@ class FrameRefiner(abc.ABC):
                 out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx],
                                              idx, iters)  # fmt: skip
             else:
-                out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx], iters=iters)
+                s_in = None if self.instance else s0[idx]
+                out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters=iters)
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -334,14 +369,14 @@ class FrameRefiner(abc.ABC):
         (an object whose new ball holds no point keeps its previous cloud)."""
         history = []
         for k in range(iters):
-            out = self.refine(points, pri, R, t, s, iters=1)
+            out = self.refine(points, pri, R, t, None if self.instance else s, iters=1)
             R, t, s = (np.asarray(x, np.float64) for x in (out.R, out.t, out.s))
             history.append((out.R, out.t, out.s))
             if k + 1 < iters and np.all(np.isfinite(t)) and np.all(np.isfinite(s) & (s > 0)):
-                again = observe(idx, t, s)
+                again = observe(idx, R, t, s)
                 points = np.where(again.ok[:, None, None], again.points, points)
         Rf, tf, sf = history[-1]
-        return RefineResult(Rf, tf, sf, history, fit_score(points, pri, Rf, tf, sf))
+        return RefineResult(Rf, tf, sf, history, out.fit)  # the last call's fit: on these points
 
     def _prepare_prior(self, prior: Any, B: int) -> np.ndarray:
         if isinstance(prior, torch.Tensor):
@@ -456,6 +491,10 @@ class Refiner(FrameRefiner):
         return self.model.config
 
     @property
+    def instance(self) -> bool:  # type: ignore[override]
+        return self.config.instance
+
+    @property
     def n_obs(self) -> int:  # type: ignore[override]
         return self.config.n_obs
 
@@ -474,7 +513,7 @@ class Refiner(FrameRefiner):
         prior: ArrayLike | str | Sequence[str],
         R: ArrayLike,
         t: ArrayLike,
-        s: ArrayLike,
+        s: ArrayLike | None = None,
         iters: int | None = None,
     ) -> RefineResult:
         """Refine one object or a batch.
@@ -483,27 +522,25 @@ class Refiner(FrameRefiner):
             points: observed points, camera frame, metres: ``(N, 3)``, ``(B, N, 3)`` or a list of
                 ``(N_i, 3)``. Used as given when N equals the model's N_o, else resampled.
             prior: normalised prior points ``(M, 3)`` / ``(B, M, 3)``, a category name or a list
-                of names (bundled priors).
+                of names (bundled priors). Instance-level models (``catre_instance``): the
+                object's model points ``(M, 3)`` / ``(B, M, 3)`` in metres, in the model frame
+                (any origin); the refiner derives the FPS or box prior from them.
             R: ``(3, 3)`` / ``(B, 3, 3)`` initial rotation; ``t``: ``(3,)`` / ``(B, 3)`` initial
-                translation (m); ``s``: ``(3,)`` / ``(B, 3)`` initial box size (m).
+                translation (m); ``s``: ``(3,)`` / ``(B, 3)`` initial box size (m). Instance
+                level: ``R, t`` map the model frame to the camera, ``s`` is omitted (passing it
+                raises) and the result's ``s`` is the model's box.
             iters: iterations (default: the model's, 4).
         """
         iters = self.resolve_iters(iters)
+        self.check_level(prior, s)
+        if self.instance:
+            return self._refine_instance(points, prior, R, t, iters)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
         pri = self._prepare_prior(prior, B)
 
-        hist_R = np.empty((iters, B, 3, 3), dtype=np.float32)
-        hist_t = np.empty((iters, B, 3), dtype=np.float32)
-        hist_s = np.empty((iters, B, 3), dtype=np.float32)
-        with torch.inference_mode():
-            for lo in range(0, B, self.chunk_size):
-                sl = slice(lo, min(lo + self.chunk_size, B))
-                pose = Pose(*(self._tensor(x[sl]) for x in (R0, t0, s0)))
-                poses = self.iterate(self._tensor(obs[sl]), self._tensor(pri[sl]), pose, iters=iters)
-                for k, p in enumerate(poses):
-                    hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = (x.float().cpu().numpy() for x in p)
+        hist_R, hist_t, hist_s = self._run(obs, pri, R0, t0, s0, iters)
 
         if single:
             history = [(hist_R[k, 0], hist_t[k, 0], hist_s[k, 0]) for k in range(iters)]
@@ -512,6 +549,54 @@ class Refiner(FrameRefiner):
         R_out, t_out, s_out = history[-1]
         fit = fit_score(obs, pri, hist_R[-1], hist_t[-1], hist_s[-1])
         return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit)
+
+    def _refine_instance(self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike,
+                         iters: int) -> RefineResult:  # fmt: skip
+        """Instance level: pose the model's box centre, run the network, move back to the origin."""
+        n_models = np.shape(R)[0] if np.ndim(R) == 3 else 1
+        models = check_model_points(model_points, n_models)
+        centre, size = model_box(models)  # (B, 3) each
+        single = np.ndim(R) == 2
+        R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
+        B = len(R0)
+        if len(models) != B:
+            raise ValueError(f"prior holds {len(models)} model(s) but R holds {B} pose(s)")
+        obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
+        cfg = self.config
+        pri = np.stack([instance_prior(m - c, cfg.instance_prior, cfg.n_prior, seed=self.seed)
+                        for m, c in zip(models, centre, strict=True)])  # fmt: skip
+        t_box = t0 + np.einsum("bij,bj->bi", R0, centre)
+        hist_R, hist_t, _ = self._run(obs, pri, R0, t_box, size, iters)
+        hist_t -= np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
+        s_out = size.astype(np.float32)
+        if single:
+            history = [(hist_R[k, 0], hist_t[k, 0], s_out[0]) for k in range(iters)]
+        else:
+            history = [(hist_R[k], hist_t[k], s_out) for k in range(iters)]
+        # fit on the model's surface (box-corner priors have no surface): points in metres, s = 1
+        surf = np.stack([instance_prior(m - c, "fps", min(256, len(m)), seed=self.seed)
+                         for m, c in zip(models, centre, strict=True)])  # fmt: skip
+        t_fit = hist_t[-1] + np.einsum("bij,bj->bi", hist_R[-1], centre)
+        # normalised by the box, as every prior of fit_score: its tolerance scales with the size
+        fit = fit_score(obs, surf / size[:, None], hist_R[-1], t_fit, size)
+        R_out, t_out, s_res = history[-1]
+        return RefineResult(R_out, t_out, s_res, history, fit[0] if single else fit)
+
+    def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
+             iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))``, chunk by chunk."""
+        B = len(R)
+        hist_R = np.empty((iters, B, 3, 3), dtype=np.float32)
+        hist_t = np.empty((iters, B, 3), dtype=np.float32)
+        hist_s = np.empty((iters, B, 3), dtype=np.float32)
+        with torch.inference_mode():
+            for lo in range(0, B, self.chunk_size):
+                sl = slice(lo, min(lo + self.chunk_size, B))
+                pose = Pose(*(self._tensor(x[sl]) for x in (R, t, s)))
+                poses = self.iterate(self._tensor(obs[sl]), self._tensor(pri[sl]), pose, iters=iters)
+                for k, p in enumerate(poses):
+                    hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = (x.float().cpu().numpy() for x in p)
+        return hist_R, hist_t, hist_s
 
     def iterate(
         self, obs: torch.Tensor, prior: torch.Tensor, pose: Pose, iters: int | None = None
@@ -535,3 +620,4 @@ class Refiner(FrameRefiner):
             f"Refiner(config=n_obs={self.config.n_obs}, n_prior={self.config.n_prior}, "
             f"device={self.device}, precision={self.precision})"
         )
+

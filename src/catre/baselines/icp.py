@@ -31,7 +31,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..checks import check_pose
+from ..checks import check_model_points, check_pose
+from ..geometry.boxes import model_box
 from ..geometry.fit import fit_score
 from ..refiner import ArrayLike, FrameRefiner, RefineResult, prepare_points
 
@@ -184,6 +185,10 @@ class IcpRefiner(FrameRefiner):
         n_obs: observed points per object; give CATRE's N_o so both see the same points.
         n_prior: prior points (None: the bundled prior as it is, 1024 points).
         seed: seed of the point sampling (as :class:`~catre.Refiner`'s).
+        instance: the model-based baseline of instance-level refinement: the prior is each
+            object's own model points in metres (any origin), ``s`` is omitted, as for an
+            instance-level :class:`~catre.Refiner` (with ``method="plane"``: point-to-plane ICP
+            against the CAD model).
 
     :meth:`refine` returns one history entry (ICP runs to convergence, it has no iterations to
     report); ``iters`` is accepted and ignored. A degenerate ICP transform keeps the init.
@@ -199,6 +204,7 @@ class IcpRefiner(FrameRefiner):
         n_obs: int = 1024,
         n_prior: int | None = None,
         seed: int = 0,
+        instance: bool = False,
     ) -> None:
         require_open3d()
         if method not in ICP_METHODS:
@@ -215,6 +221,9 @@ class IcpRefiner(FrameRefiner):
         self.max_iter = int(max_iter)
         self.n_obs, self.n_prior, self.seed, self.iters = int(n_obs), n_prior, int(seed), 1
         self.name = f"icp-{method}"
+        self.instance = bool(instance)
+        if self.instance and method == "point-scale":
+            raise ValueError("method='point-scale' rescales the prior; an instance model's size is fixed")
 
     def refine(
         self,
@@ -222,15 +231,42 @@ class IcpRefiner(FrameRefiner):
         prior: ArrayLike | str | Sequence[str],
         R: ArrayLike,
         t: ArrayLike,
-        s: ArrayLike,
+        s: ArrayLike | None = None,
         iters: int | None = None,
     ) -> RefineResult:
         """Align each object's prior to its points: shapes as :meth:`catre.Refiner.refine`."""
         self.resolve_iters(iters)
+        self.check_level(prior, s)
+        if self.instance:
+            return self._refine_instance(points, prior, R, t)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.n_obs, self.seed)
         pri = self._prepare_prior(prior, B)
+        return self._run(obs, pri, R0, t0, s0, single)
+
+    def _refine_instance(
+        self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike
+    ) -> RefineResult:
+        # The model, centred on its box and divided by it, is a side-1 prior posed at the box centre.
+        single = np.ndim(R) == 2
+        models = check_model_points(model_points, np.shape(R)[0] if not single else 1)
+        centre, size = model_box(models)
+        R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
+        B = len(R0)
+        if len(models) != B:
+            raise ValueError(f"prior holds {len(models)} model(s) but R holds {B} pose(s)")
+        obs = prepare_points(points, B, single, self.n_obs, self.seed)
+        pri = (models - centre[:, None]) / size[:, None]
+        out = self._run(obs, pri, R0, t0 + np.einsum("bij,bj->bi", R0, centre), size, single)
+        Rs, ts = out.R.reshape(B, 3, 3), out.t.reshape(B, 3)
+        ts = (ts - np.einsum("bij,bj->bi", Rs, centre)).astype(np.float32)
+        ts = ts[0] if single else ts
+        return RefineResult(out.R, ts, out.s, [(out.R, ts, out.s)], out.fit)
+
+    def _run(self, obs: np.ndarray, pri: np.ndarray, R0: np.ndarray, t0: np.ndarray, s0: np.ndarray,
+             single: bool) -> RefineResult:  # fmt: skip
+        B = len(R0)
         out = [
             icp_refine(obs[i], pri[i], R0[i], t0[i], s0[i], self.method, self.direction,
                        self.max_distance, self.max_iter)

@@ -20,7 +20,7 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     src.add_argument(
         "--pretrained",
         metavar="NAME",
-        help="shipped weights by name (default catre_synth_256; catre_synth_256_stage4: previous release)",
+        help="shipped weights by name (default catre_synth_256; catre_instance: instance level, BOP data)",
     )
     g.add_argument("--config", default="catre", help="model config for --random-weights (default: catre)")
 

@@ -31,6 +31,12 @@ def add_bop_parser(protocols: argparse._SubParsersAction) -> None:
         help="pose errors to compute (default: all three; AR needs all three)",
     )
     b.add_argument("--per-object", action="store_true", help="add one row per obj_id")
+    b.add_argument(
+        "--add",
+        action="store_true",
+        help="also report ADD(-S): recall at 0.1 x diameter and the AUC for 0-10 cm (LM / YCB-V)",
+    )
+    b.add_argument("--no-ar", action="store_true", help="with --add: skip the BOP19 AR (no rendering)")
     b.add_argument("--targets", metavar="JSON", help="BOP targets file (e.g. test_targets_bop19.json)")
     b.add_argument(
         "--visib-min", type=float, default=0.1, help="without --targets: minimum visible fraction of a gt"
@@ -54,8 +60,30 @@ def _json_ready(x: Any) -> Any:
 
 def run_bop(args: argparse.Namespace) -> int:
     from catre.data.io import atomic_write_text
-    from catre.pipeline import evaluate_bop
+    from catre.pipeline import evaluate_add, evaluate_bop
 
+    if args.no_ar and not args.add:
+        raise ValueError("--no-ar needs --add (there would be nothing to report)")
+    if args.add and args.targets:
+        raise ValueError("--add scores every gt with visib_fract >= --visib-min; it does not read --targets")
+    out: dict[str, Any] = {}
+    if args.add:
+        a = evaluate_add(args.results, args.data, args.models, visib_min=args.visib_min,
+                         progress=not args.no_progress)  # fmt: skip
+        print(f"{'':>10} {'ADD(-S)<0.1d':>12} {'AUC 0-10cm':>10} {'median mm':>9} {'n_gt':>6} {'missing':>7}")
+        rows = [("all", a.summary)]
+        if args.per_object:
+            rows += [(f"obj {o}", v) for o, v in a.per_object.items()]
+        for name, v in rows:
+            print(f"{name:>10} {v['add_01d']:>12.1f} {v['auc']:>10.1f} {v['median_mm']:>9.2f} "
+                  f"{int(v['n_gt']):>6} {int(v['n_missing']):>7}")  # fmt: skip
+        print("(ADD for objects without symmetries, ADD-S otherwise; recall and AUC in %)")
+        out["add"] = {**a.summary, "per_object": {str(k): v for k, v in a.per_object.items()}}
+        if args.no_ar:
+            if args.json:
+                atomic_write_text(args.json, json.dumps(_json_ready(out), indent=2, allow_nan=False) + "\n")
+                print(f"wrote {args.json}")
+            return 0
     rep = evaluate_bop(
         args.results,
         args.data,
@@ -75,6 +103,7 @@ def run_bop(args: argparse.Namespace) -> int:
     if rep.n_unused:
         print(f"{rep.n_unused} estimate(s) are for images outside the evaluation and were not used")
     if args.json:
-        atomic_write_text(args.json, json.dumps(_json_ready(rep.summary), indent=2, allow_nan=False) + "\n")
+        summary = {**rep.summary, **out}
+        atomic_write_text(args.json, json.dumps(_json_ready(summary), indent=2, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
     return 0

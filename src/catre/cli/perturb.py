@@ -6,7 +6,7 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from catre.data.perturb import PROFILE_NAMES
+    from catre.data.perturb import BOP_PROFILES, PROFILE_NAMES
 
     p = sub.add_parser(
         "perturb",
@@ -16,8 +16,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "error models calibrated to those estimators' published REAL275 numbers (missed objects, "
         "scores, eroded/dilated masks and mug-handle flag errors included). Deterministic per --seed.",
     )
-    p.add_argument("--data", required=True, help="NOCS-layout dataset (e.g. catre synth output)")
-    p.add_argument("--profile", required=True, choices=PROFILE_NAMES, help="error model")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="NOCS-layout dataset (e.g. catre synth output), or a BOP split (--format bop)",
+    )
+    p.add_argument(
+        "--profile",
+        required=True,
+        choices=(*PROFILE_NAMES, *BOP_PROFILES),
+        help="error model (posecnn: instance-level, --format bop only)",
+    )
+    p.add_argument("--models", help="with --format bop: the models directory (models_info.json)")
     p.add_argument("--multiplier", type=float, default=1.0, help="scale every error std by this (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument(
@@ -27,9 +37,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--format",
-        choices=("results", "json"),
+        choices=("results", "json", "bop"),
         default="results",
-        help="results_*.pkl per image (NOCS/SPD/DualPoseNet style, default) or the reference init JSON",
+        help="results_*.pkl per image (NOCS/SPD/DualPoseNet style, default), the reference init JSON, "
+        "or a BOP19 results CSV of a BOP split (instance level: pose errors only)",
     )
     p.add_argument(
         "--masks",
@@ -49,7 +60,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from catre.data.masks import mask_profile
-    from catre.data.perturb import perturb_dataset
+    from catre.data.perturb import BOP_PROFILES, perturb_bop, perturb_dataset
+
+    if (args.format == "bop") != (args.profile in BOP_PROFILES):
+        need = "bop" if args.profile in BOP_PROFILES else "results or json"
+        raise ValueError(f"--profile {args.profile} needs --format {need}")
+    if args.format == "bop":
+        if not args.models:
+            raise ValueError("--format bop needs --models MODELS_DIR (models_info.json)")
+        if args.masks != "profile" or args.leak is not None or args.split:
+            raise ValueError("--masks, --leak and --split are not used with --format bop")
+        rep = perturb_bop(args.data, args.models, args.out, args.profile, seed=args.seed,
+                          multiplier=args.multiplier, progress=not args.no_progress,
+                          overwrite=args.overwrite)  # fmt: skip
+        print(f"wrote {rep.detected} init poses of {rep.objects} objects in {rep.frames} images to {rep.out} "
+              f"(profile {args.profile}, x{args.multiplier:g}, seed {args.seed})")  # fmt: skip
+        return 0
+    if args.models:
+        raise ValueError("--models is only used with --format bop")
 
     noise = None
     if args.masks != "profile":

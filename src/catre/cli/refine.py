@@ -54,9 +54,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--models", metavar="DIR", help="models directory (models_info.json, obj_XXXXXX.ply)")
     b.add_argument(
         "--prior",
-        choices=("instance", "category"),
+        choices=("instance", "box", "category"),
         default=None,
-        help="instance: points of the object's own model (default); category: a bundled category prior",
+        help="instance: the object's own model (default; the shipped catre_instance unless a model is "
+        "named); box: the corners of its box (catre_instance_box); category: a bundled category prior",
+    )
+    b.add_argument(
+        "--masks",
+        default=None,
+        metavar="DIR",
+        help="mask folder of each scene (default mask_visib; mask_det: catre synth's detector-like masks)",
     )
     b.add_argument(
         "--category",
@@ -81,9 +88,14 @@ def run(args: argparse.Namespace) -> int:
     if args.vis < 0:
         raise ValueError(f"--vis must be >= 0, got {args.vis}")
     if args.format == "nocs":
-        bop_only = [f"--{k}" for k in ("models", "prior", "category") if getattr(args, k, None) is not None]
+        given = ("models", "prior", "category", "masks")
+        bop_only = [f"--{k}" for k in given if getattr(args, k, None) is not None]
         if bop_only:
             raise ValueError(f"{', '.join(bop_only)}: only used with --format bop")
+    named = any(getattr(args, k, None) for k in ("ckpt", "official", "random_weights", "pretrained"))
+    if args.format == "bop" and not named and args.method != "none" and args.prior != "category":
+        # the instance-level model (for ICP it only sets N_o and the instance level)
+        args.pretrained = "catre_instance_box" if args.prior == "box" else "catre_instance"
     model = load_model(args)
     switches = {"recrop": args.recrop, "remove_plane": args.remove_plane, **icp_options(args)}
     refiner = make_refiner(
@@ -103,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.models:
             raise ValueError("--format bop needs --models MODELS_DIR (models_info.json, obj_XXXXXX.ply)")
         rep = refine_bop(args.data, args.models, args.init, args.out, refiner, prior=args.prior or "instance",
-                         categories=args.category, **common)  # fmt: skip
+                         categories=args.category, masks=args.masks or "mask_visib", **common)  # fmt: skip
     else:
         rep = refine_dataset(args.data, args.init, args.out, refiner, **common)
     print_refine_report(rep)

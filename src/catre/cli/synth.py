@@ -17,6 +17,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "label pickles. The same --seed gives identical files for any --workers.",
     )
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--format",
+        choices=("nocs", "bop"),
+        default="nocs",
+        help="nocs: REAL275 layout (default); bop: BOP layout (test/ split, models/ with "
+        "models_info.json, exact mask_visib and detector-like mask_det) for instance-level work",
+    )
+    p.add_argument(
+        "--mask-profile",
+        default="maskrcnn",
+        help="with --format bop: the mask profile of mask_det (clean, maskrcnn, harsh; default maskrcnn)",
+    )
     p.add_argument("--scenes", type=int, default=4, help="number of scenes (default 4)")
     p.add_argument("--frames", type=int, default=1, help="camera views per scene (default 1)")
     p.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
@@ -79,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--scenes, --frames and --workers must be >= 1")
     if args.moving_objects and not args.sequence:
         raise ValueError("--moving-objects needs --sequence")
+    if args.format == "bop":
+        from catre.data.masks import mask_profile
+
+        mask_profile(args.mask_profile)  # an unknown profile fails before any rendering
     workers = min(args.workers, os.cpu_count() or 1, args.scenes * args.frames)
     config = SynthConfig(
         intrinsics=NAMED_INTRINSICS[args.camera],
@@ -91,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         sequence=args.sequence,
         moving_objects=args.moving_objects,
         fps=args.fps,
+        layout=args.format,
+        mask_profile=args.mask_profile,
     )
     rep = generate_dataset(args.out, args.scenes, args.seed, config, workers, progress=not args.no_progress)
     print(

@@ -408,6 +408,7 @@ def read_bop_frame(
     load_color: bool = False,
     masks: bool = True,
     report: ReadReport | None = None,
+    mask_dir: str = "mask_visib",
 ) -> Frame:
     """Read one BOP image with its objects, everything in metres.
 
@@ -418,6 +419,10 @@ def read_bop_frame(
         names: optional ``obj_id -> category`` map; default ``f"obj_{obj_id:06d}"``.
         masks: compose the instance-id image from ``mask_visib``; objects whose visible mask is
             empty are skipped and counted in ``report``.
+        mask_dir: the folder of those masks (``mask_visib``; ``mask_det`` holds the detector-like
+            masks of ``catre synth --format bop``). Masks of another folder may overlap, as a
+            detector's do: each object then keeps its own (``ObjectAnnotation.mask``) and the
+            instance image gives overlapping pixels to the first.
 
     Returns:
         A :class:`Frame` with ``depth (H, W) uint16`` raw (``depth_scale`` = units per metre =
@@ -449,6 +454,7 @@ def read_bop_frame(
     gt_list = sc.gt.get(im_id, [])
     infos = sc.gt_info.get(im_id) if sc.gt_info is not None else None
     inst_mask = np.full((H, W), BOP_BACKGROUND, dtype=np.int32) if masks else None
+    own_masks: dict[int, np.ndarray] = {}
     objects: list[ObjectAnnotation] = []
     for g, e in enumerate(gt_list):
         where = f"{d / 'scene_gt.json'} image {im_id} gt {g}"
@@ -463,14 +469,20 @@ def read_bop_frame(
         t_m2c = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c") * _MM
         check_rotations(R, f"{where}: cam_R_m2c")
         if inst_mask is not None:
-            mp = d / "mask_visib" / f"{im_id:06d}_{g:06d}.png"
+            if not (d / mask_dir).is_dir():
+                raise FileNotFoundError(f"{d / mask_dir}: no such mask folder")
+            mp = d / mask_dir / f"{im_id:06d}_{g:06d}.png"
             m = _read_binary_mask(mp, (H, W))
             if not m.any():
                 report.skip("empty_mask", f"{mp}: visible mask of obj_id {oid} has no pixels")
                 continue
-            if np.any(inst_mask[m] != BOP_BACKGROUND):
-                report.skip("mask_overlap", f"{mp}: overlaps an earlier visible mask; overlap reassigned")
-            inst_mask[m] = g
+            if mask_dir != "mask_visib":  # detector masks overlap: each object keeps its own
+                own_masks[g] = m
+                inst_mask[m & (inst_mask == BOP_BACKGROUND)] = g
+            else:
+                if np.any(inst_mask[m] != BOP_BACKGROUND):
+                    report.skip("mask_overlap", f"{mp}: overlaps an earlier visible mask; overlap reassigned")
+                inst_mask[m] = g
         bbox = None
         extra: dict[str, Any] = {
             "t_m2c": t_m2c,
@@ -494,6 +506,7 @@ def read_bop_frame(
                 t=t_m2c + R @ info.center,
                 size=info.size.copy(),
                 bbox=bbox,  # type: ignore[arg-type]
+                mask=own_masks.get(g),
                 extra=extra,
             )
         )

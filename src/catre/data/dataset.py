@@ -24,14 +24,15 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from ..geometry.boxes import model_box
 from ..geometry.rotations import perturb_rotation
-from ..geometry.symmetry import CATEGORIES, is_symmetric
+from ..geometry.symmetry import CATEGORIES, is_symmetric, y_symmetry_rotations
 from .bop import BopModelInfo, BopScene, list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from .camera import Intrinsics
 from .masks import MaskNoise, corrupt_depth, corrupt_mask, mask_profile
 from .nocs import list_frames, read_annotations, read_frame
 from .observation import observe_object
-from .priors import axes_prior, box_prior, load_mean_shapes, resolve_prior
+from .priors import axes_prior, box_prior, instance_prior, load_mean_shapes, resolve_prior
 from .types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -210,7 +211,13 @@ class ObjectSampleDataset(Dataset):
         n_obs: observed points per sample (DESIGN.md §2: 1024).
         n_prior: prior points per sample (resampled to this count).
         prior: ``"mean_shape"`` (needs ``mean_shape_path``), ``"bundled"``, ``"box"`` (8 corners),
-            ``"axes"`` (4 axis points), or a dict ``category -> (M, 3)`` points (box side 1).
+            ``"axes"`` (4 axis points), a dict ``category -> (M, 3)`` points (box side 1), or
+            ``"instance"``: each object's own model (``instance_models``), the instance level.
+        instance_models: for ``prior="instance"``, ``{model_name: (M, 3)}`` model points in metres
+            in the frame of the annotations' poses (:func:`catre.data.nocs.read_instance_models`).
+        instance_prior: ``"fps"`` (``n_prior`` farthest model points) or ``"box"`` (the 8 corners
+            of the model's tight box).
+        include_categories: keep only the objects of these categories (None: all).
         seed: base seed; item ``i`` of epoch ``e`` uses ``default_rng([seed, e, i])``.
         init_noise: None (no init: ball around gt), True (DESIGN.md §5 :class:`InitNoise`) or an
             :class:`InitNoise`.
@@ -232,7 +239,17 @@ class ObjectSampleDataset(Dataset):
     ``size_init`` when ``init_noise`` is set, ``category`` int64 (index into :attr:`categories`),
     ``class_id`` int64, ``symmetric``/``handle_visible`` bool, ``inst_id`` int64, ``index`` int64
     (the item actually returned), ``frame_id`` str.
+
+    Instance level (``prior="instance"``): the object frame is the model's tight box centred at
+    0 (``t`` is the box centre, ``size`` the box, exact in ``size_init`` too), ``prior`` is in
+    metres, and the items add ``model_points (128, 3)`` (the loss points, farthest-point
+    sampled) and the model's symmetries ``sym_R (72, 3, 3)``, ``sym_t (72, 3)`` (rotations about
+    the y axis in 5° steps for symmetric objects, identities otherwise).
     """
+
+    #: symmetry candidates of the instance loss: y rotations in 5 degree steps
+    N_SYMMETRIES = 72
+    N_LOSS_POINTS = 128
 
     def __init__(
         self,
@@ -248,6 +265,9 @@ class ObjectSampleDataset(Dataset):
         max_fallback: int = 10,
         depth_augment: DepthAugmentFn | None = None,
         mask_noise: MaskNoise | str | Mapping[str, float] | None = None,
+        instance_models: Mapping[str, np.ndarray] | None = None,
+        instance_prior: str = "fps",
+        include_categories: Sequence[str] | None = None,
     ) -> None:
         if n_obs < 1 or n_prior < 1:
             raise ValueError(f"n_obs and n_prior must be >= 1, got {n_obs}, {n_prior}")
@@ -268,10 +288,15 @@ class ObjectSampleDataset(Dataset):
         # (frame index, inst_id) per object, from annotations only (no images are read here).
         self.index: list[tuple[int, int]] = []
         cats_found: list[str] = []
+        keep = None if include_categories is None else set(include_categories)
         for fi in range(len(self.source)):
             for obj in self.source.annotations(fi):
+                if keep is not None and obj.category not in keep:
+                    continue
                 self.index.append((fi, obj.inst_id))
                 cats_found.append(obj.category)
+        if keep is not None and not self.index:
+            raise ValueError(f"include_categories={sorted(keep)}: no object of these categories in the data")
         if categories is None:
             found = set(cats_found)
             categories = CATEGORIES if found <= set(CATEGORIES) else sorted(found)
@@ -279,7 +304,31 @@ class ObjectSampleDataset(Dataset):
         missing = sorted(set(cats_found) - set(self.categories))
         if missing:
             raise ValueError(f"categories {missing} of the data are not in categories={self.categories}")
-        self.priors = self._resolve_priors(prior, sorted(set(cats_found)), mean_shape_path)
+        self.instance = isinstance(prior, str) and prior == "instance"
+        self.instance_prior = instance_prior
+        self._models: dict[str, tuple[np.ndarray, ...]] = {}
+        if self.instance:
+            if instance_models is None:
+                raise ValueError("prior='instance' needs instance_models ({model_name: (M, 3) points})")
+            if instance_prior not in ("fps", "box"):
+                raise ValueError(f"instance_prior must be 'fps' or 'box', got {instance_prior!r}")
+            self.instance_models = instance_models
+            self.priors = {}
+        else:
+            self.priors = self._resolve_priors(prior, sorted(set(cats_found)), mean_shape_path)
+
+    def _instance_model(self, name: str) -> tuple[np.ndarray, ...]:
+        """``(centre, size, prior, loss points)`` of one model, cached (deterministic per seed)."""
+        if name not in self._models:
+            if name not in self.instance_models:
+                raise ValueError(f"instance_models has no model named {name!r}")
+            pts = np.asarray(self.instance_models[name], np.float64)
+            c, size = model_box(pts)
+            p = (pts - c).astype(np.float32)
+            prior = instance_prior(p, self.instance_prior, self.n_prior, seed=self.seed)
+            loss_pts = instance_prior(p, "fps", self.N_LOSS_POINTS, seed=self.seed)
+            self._models[name] = (c, size, prior, loss_pts)
+        return self._models[name]
 
     # -- priors
     def _resolve_priors(
@@ -337,9 +386,17 @@ class ObjectSampleDataset(Dataset):
         if obj is None:
             raise ValueError(f"frame {frame.frame_id}: instance {inst} was dropped by the reader")
         out: dict[str, Any] = {}
-        R_c, t_c, s_c = obj.R, obj.t, obj.size
+        R_gt, t_gt, s_gt = obj.R, obj.t, obj.size
+        if self.instance:  # the pose of the model's box centre, the size of its box
+            centre, s_gt, prior, loss_pts = self._instance_model(obj.model_name)
+            t_gt = obj.t + obj.R @ centre
+        else:
+            prior = self.priors[obj.category]
+        R_c, t_c, s_c = R_gt, t_gt, s_gt
         if self.init_noise is not None:
-            R_c, t_c, s_c = self.init_noise.sample(obj.R, obj.t, obj.size, rng)
+            R_c, t_c, s_c = self.init_noise.sample(R_gt, t_gt, s_gt, rng)
+            if self.instance:
+                s_c = s_gt
             out.update(R_init=_f32(R_c), t_init=_f32(t_c), size_init=_f32(s_c))
         depth, depth_scale = frame.depth, frame.depth_scale
         mask = frame.instance_mask(inst)
@@ -372,10 +429,10 @@ class ObjectSampleDataset(Dataset):
             sym = bool(obj.extra.get("symmetric", False))
         out.update(
             points=torch.from_numpy(np.ascontiguousarray(obs.points, dtype=np.float32)),
-            prior=torch.from_numpy(self.priors[obj.category].copy()),
-            R=_f32(obj.R),
-            t=_f32(obj.t),
-            size=_f32(obj.size),
+            prior=torch.from_numpy(prior.copy()),
+            R=_f32(R_gt),
+            t=_f32(t_gt),
+            size=_f32(s_gt),
             category=torch.tensor(self.categories.index(obj.category), dtype=torch.int64),
             class_id=torch.tensor(obj.class_id, dtype=torch.int64),
             symmetric=torch.tensor(sym),
@@ -384,6 +441,14 @@ class ObjectSampleDataset(Dataset):
             index=torch.tensor(j, dtype=torch.int64),
             frame_id=frame.frame_id,
         )
+        if self.instance:
+            K = self.N_SYMMETRIES
+            if sym:  # about the y axis through the model origin, in the box-centred frame
+                sym_R = y_symmetry_rotations(K)
+                sym_t = sym_R @ centre - centre
+            else:
+                sym_R, sym_t = np.broadcast_to(np.eye(3), (K, 3, 3)), np.zeros((K, 3))
+            out.update(model_points=torch.from_numpy(loss_pts.copy()), sym_R=_f32(sym_R), sym_t=_f32(sym_t))
         return out
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "load_pickle",
     "read_annotations",
     "read_frame",
+    "read_instance_models",
     "read_label",
     "read_mask",
     "read_meta",
@@ -410,3 +411,28 @@ def read_frame(
     if load_color:
         _ = frame.color
     return frame
+
+
+def read_instance_models(root: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """The object models of a ``catre synth`` data set, in metres: ``{model_name: (M, 3)}``.
+
+    ``root/obj_models.pkl`` holds NOCS-normalised surface points (box diagonal 1) and
+    ``root/abs_scales.pkl`` the absolute box extents (metres); the model in the frame of the
+    ground-truth pose (``x_cam = R x + t``) is the points times the box diagonal. These are the
+    instance-level priors of training (:class:`catre.data.dataset.ObjectSampleDataset`).
+    """
+    r = Path(root)
+    pts, scales = load_pickle(r / "obj_models.pkl"), load_pickle(r / "abs_scales.pkl")
+    if not isinstance(pts, Mapping) or not isinstance(scales, Mapping):
+        raise ValueError(f"{r}: obj_models.pkl and abs_scales.pkl must hold dicts keyed by model name")
+    missing = sorted(set(pts) - set(scales))
+    if missing:
+        raise ValueError(f"{r / 'abs_scales.pkl'}: no extents for model(s) {missing[:5]}")
+    out = {}
+    for name, p in pts.items():
+        p = as_finite_array(p, f"{r / 'obj_models.pkl'} [{name}]")
+        ext = as_finite_array(scales[name], f"{r / 'abs_scales.pkl'} [{name}]").reshape(-1)
+        if p.ndim != 2 or p.shape[1] != 3 or ext.shape != (3,) or not np.all(ext > 0):
+            raise ValueError(f"{r}: model {name!r} needs (M, 3) points and 3 positive extents")
+        out[name] = (p * np.linalg.norm(ext)).astype(np.float32)
+    return out

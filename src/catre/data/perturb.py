@@ -40,6 +40,7 @@ from .masks import MaskNoise, corrupt_mask
 from .types import Frame, ObjectAnnotation
 
 __all__ = [
+    "BOP_PROFILES",
     "GT_NOISE",
     "PROFILES",
     "PROFILE_NAMES",
@@ -48,6 +49,7 @@ __all__ = [
     "PerturbReport",
     "gt_noise",
     "object_rng",
+    "perturb_bop",
     "perturb_dataset",
     "perturb_frame",
     "perturb_mask",
@@ -153,6 +155,25 @@ PROFILES: dict[str, NoiseProfile] = {
         ray_factor=2.0,
         size_rel=(0.1123, 0.1538),
         note="calibrated to DualPoseNet (init) on REAL275, DESIGN.md §6 (5° and 2cm chosen)",
+    ),
+}
+
+
+#: Instance-level (BOP) error models: pose errors only (the size is the model's), no misses.
+#: ``posecnn`` imitates PoseCNN's LM estimates (ADD(-S) 0.1d recall 62.7 in the CATRE paper's
+#: instance-level table); calibrated on `catre synth --format bop` test splits, see MODEL_CARD.md.
+BOP_PROFILES: dict[str, NoiseProfile] = {
+    "posecnn": NoiseProfile(
+        name="posecnn",
+        miss_rate=0.0,
+        p_bad=0.25,
+        rot_deg=(5.75, 28.75),
+        trans_cm=(0.69, 2.875),
+        ray_factor=2.0,
+        size_rel=(0.0, 0.0),
+        mask_px=0,
+        handle_flip=0.0,
+        note="calibrated to PoseCNN's ADD(-S) 0.1d recall on LM (62.7) on synthetic BOP splits",
     ),
 }
 
@@ -526,4 +547,61 @@ def perturb_dataset(
         rep.files.append(path)
     if fmt == "json":
         rep.files.append(write_init_json(rep.out, inits))
+    return rep
+
+
+def perturb_bop(
+    data: str | os.PathLike[str],
+    models: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    profile: str = "posecnn",
+    seed: int = 0,
+    multiplier: float = 1.0,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> PerturbReport:
+    """Write a BOP19 results CSV of init poses for every gt object of the BOP split ``data``
+    (an existing ``out`` file is refused unless ``overwrite``).
+
+    Each object (its box centre, :mod:`catre.data.bop`) is perturbed by the instance-level profile
+    (:data:`BOP_PROFILES`; rotation about a random axis, translation larger along the viewing ray)
+    with its own generator (:func:`object_rng` of the frame id and gt index), and written back as
+    the pose of the model origin (mm); ``score`` falls with the error, ``time`` is -1.
+    ``multiplier`` scales the rotation and translation stds.
+    """
+    from tqdm import tqdm
+
+    from .bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
+    from .bop_results import BopEstimate, write_bop_results
+
+    if profile not in BOP_PROFILES:
+        raise ValueError(f"unknown BOP profile {profile!r}; known: {', '.join(sorted(BOP_PROFILES))}")
+    m = _check_multiplier(multiplier)
+    if Path(out).exists() and not overwrite:
+        raise ValueError(f"out {out} already exists; pass overwrite (--overwrite) to replace it")
+    base = BOP_PROFILES[profile]
+    rot, trans = (m * base.rot_deg[0], m * base.rot_deg[1]), (m * base.trans_cm[0], m * base.trans_cm[1])
+    prof = replace(base, rot_deg=rot, trans_cm=trans)
+    models_dir = Path(models)
+    infos = load_models_info(models_dir / "models_info.json")
+    frames = list_bop_frames(data)
+    if not frames:
+        raise ValueError(f"--data {data}: no BOP images found (expected SCENE_ID/scene_gt.json folders)")
+    rep = PerturbReport(Path(out))
+    ests = []
+    scenes: dict[Path, object] = {}
+    for sd, im in tqdm(frames, desc="catre perturb", unit="image", disable=not progress):
+        if sd not in scenes:
+            scenes[sd] = read_bop_scene(sd)
+        sc = scenes[sd]
+        f = read_bop_frame(sc, im, infos, masks=False)  # type: ignore[arg-type]
+        rep.frames += 1
+        for o in f.objects:
+            rep.objects += 1
+            d = _Draws.draw(object_rng(seed, f.frame_id, o.inst_id))
+            R, t, _, score = _mixture_pose(o, prof, d)
+            t_m2c = t - R @ o.extra["model_center"]
+            ests.append(BopEstimate(int(sd.name), im, o.class_id, score, R, t_m2c * 1000.0))
+            rep.detected += 1
+    rep.files.append(write_bop_results(out, ests))
     return rep

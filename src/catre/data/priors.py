@@ -29,6 +29,7 @@ __all__ = [
     "box_prior",
     "bundled_prior",
     "fps_prior",
+    "instance_prior",
     "load_mean_shapes",
     "normalize_prior",
     "resolve_prior",
@@ -171,6 +172,29 @@ def fps_prior(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     start = int(np.random.default_rng(seed).integers(len(p)))
     idx = fpsample.fps_sampling(np.ascontiguousarray(p, dtype=np.float32), n, start_idx=start)
     return p[np.asarray(idx, dtype=np.int64)].astype(np.float32)
+
+
+def instance_prior(points: np.ndarray, kind: str = "fps", n: int = 128, seed: int = 0) -> np.ndarray:
+    """The instance-level prior of a model centred on its tight box (the paper's LM study).
+
+    ``points: (M, 3)`` model points in metres, already centred on their box
+    (:func:`catre.geometry.boxes.model_box`); ``kind="fps"``: ``n`` farthest points
+    (:func:`fps_prior`), ``"box"``: the 8 corners of the tight box (``n`` must be 8).
+
+    Returns:
+        (n, 3) float32, metres, model frame.
+    """
+    from catre.geometry.boxes import box_corners, model_box
+
+    p = _check_shape_array(points, "model points")
+    if kind == "fps":
+        return _resample(p, n, np.random.default_rng(seed)).astype(np.float32)
+    if kind == "box":
+        if n != 8:
+            raise ValueError(f"the box prior has 8 points, got n={n}")
+        _, size = model_box(p)
+        return np.asarray(box_corners(size), dtype=np.float32)
+    raise ValueError(f"kind must be 'fps' or 'box', got {kind!r}")
 
 
 @functools.cache

@@ -97,6 +97,10 @@ class SynthConfig:
     #: in a sequence, objects also slide and turn slowly on the table
     moving_objects: bool = False
     fps: float = 30.0
+    #: files written: "nocs" (REAL275 layout) or "bop" (:mod:`catre.data.synth_bop`)
+    layout: str = "nocs"
+    #: the detector-like masks of the BOP layout's ``mask_det`` (a :mod:`catre.data.masks` profile)
+    mask_profile: str = "maskrcnn"
 
     def __post_init__(self) -> None:
         if self.frames_per_scene < 1:
@@ -117,6 +121,10 @@ class SynthConfig:
             raise ValueError(f"fps must be positive, got {self.fps}")
         if self.moving_objects and not self.sequence:
             raise ValueError("moving_objects needs sequence=True")
+        if self.layout not in ("nocs", "bop"):
+            raise ValueError(f"layout must be 'nocs' or 'bop', got {self.layout!r}")
+        if self.layout == "bop" and self.max_objects > 9:
+            raise ValueError(f"the BOP layout numbers objects 1..9 per scene; max_objects={self.max_objects}")
 
 
 @dataclass
@@ -583,7 +591,26 @@ def _model_points(shape: ShapeModel, seed: int, n: int = 1024) -> np.ndarray:
     return (np.asarray(pts) / shape.nocs_scale).astype(np.float32)
 
 
+def _work_bop(task: tuple[int, int]) -> dict[str, Any]:
+    from .synth_bop import bop_frame_done, write_bop_frame, write_bop_models
+
+    k, f = task
+    out, seed, cfg = _STATE["out"], _STATE["seed"], _STATE["config"]
+    if bop_frame_done(out, k, f).is_file():
+        part = json.loads(bop_frame_done(out, k, f).read_text())
+        return {"labelled": len(part["gt"]), "skipped": 0, "resumed": 1, "models": {}}
+    scene = _scene(k)
+    if f == 0:  # the meshes before the frame: a complete frame 0 means complete models
+        write_bop_models(out, k, scene.objects)
+    frame = render_frame(scene, f, seed, cfg)
+    rng = _rng(seed, 3, k, f)
+    n = write_bop_frame(out, scene, frame, f, cfg.intrinsics, rng, cfg.mask_profile)
+    return {"labelled": n, "skipped": frame.n_skipped_small, "resumed": 0, "models": {}}
+
+
 def _work(task: tuple[int, int]) -> dict[str, Any]:
+    if _STATE["config"].layout == "bop":
+        return _work_bop(task)
     k, f = task
     scene = _scene(k)
     done = _STATE["out"] / f"scene_{k}" / f"{f:04d}_meta.txt"
@@ -640,6 +667,9 @@ def generate_dataset(
     cam = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
     # What the frames depend on: a resumed run must be the same data set, never a mixture.
     job = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("user_models", "intrinsics")}
+    if cfg.layout == "nocs":  # NOCS runs of earlier versions, which had no layout, still resume
+        job.pop("layout")
+        job.pop("mask_profile")
     job.update(seed=seed, intrinsics=cam, user_models=[m.model_name for m in cfg.user_models])
     job_text = json.dumps(job, indent=2, sort_keys=True, default=list) + "\n"
     job_file = out / "synth_job.json"
@@ -647,7 +677,7 @@ def generate_dataset(
         raise ValueError(
             f"{out} holds frames of another synthetic data set (other seed or settings); use another out_dir"
         )
-    if not job_file.is_file() and any(out.glob("scene_*/*_meta.txt")):
+    if not job_file.is_file() and (any(out.glob("scene_*/*_meta.txt")) or (out / "models").exists()):
         raise ValueError(f"{out} already holds frames that catre synth cannot resume; use another out_dir")
     (out / "synth_info.json").unlink(missing_ok=True)  # written again, last, when complete
     atomic_write_text(job_file, job_text)
@@ -672,6 +702,10 @@ def generate_dataset(
     for r in results:
         models.update(r["models"])
     names = sorted(models)
+    if cfg.layout == "bop":
+        from .synth_bop import finish_bop
+
+        finish_bop(out, n_scenes, cfg.frames_per_scene)
 
     def fresh(a: np.ndarray, dtype: type) -> np.ndarray:
         # arrays that crossed a process boundary carry their own dtype objects, which pickle
@@ -680,12 +714,11 @@ def generate_dataset(
             np.frombuffer(np.ascontiguousarray(a, dtype=dtype).tobytes(), dtype=dtype).reshape(a.shape).copy()
         )
 
-    atomic_write_bytes(
-        out / "obj_models.pkl", pickle.dumps({n: fresh(models[n][0], np.float32) for n in names}, protocol=4)
-    )
-    atomic_write_bytes(
-        out / "abs_scales.pkl", pickle.dumps({n: fresh(models[n][1], np.float64) for n in names}, protocol=4)
-    )
+    if cfg.layout == "nocs":
+        pts = {n: fresh(models[n][0], np.float32) for n in names}
+        ext = {n: fresh(models[n][1], np.float64) for n in names}
+        atomic_write_bytes(out / "obj_models.pkl", pickle.dumps(pts, protocol=4))
+        atomic_write_bytes(out / "abs_scales.pkl", pickle.dumps(ext, protocol=4))
     labelled = sum(r["labelled"] for r in results)
     skipped = sum(r["skipped"] for r in results)
     if skipped:

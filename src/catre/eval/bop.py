@@ -34,7 +34,7 @@ import trimesh
 
 from ..data.camera import Intrinsics
 from ..data.render import render_scene
-from ..geometry.rotations import axis_angle_to_matrix
+from ..geometry.symmetry import symmetry_transforms
 from ..geometry.transforms import compose_rt, object_to_camera
 
 __all__ = [
@@ -85,35 +85,6 @@ def symmetry_transformations(model_info: Mapping[str, Any], max_sym_disc_step: f
         except (KeyError, TypeError) as exc:
             raise ValueError(f"symmetries_continuous[{k}] needs 'axis' and 'offset': {exc}") from exc
     return symmetry_transforms(np.reshape(disc, (-1, 4, 4)), cont, max_sym_disc_step)
-
-
-def symmetry_transforms(
-    discrete: np.ndarray,
-    continuous: Sequence[tuple[np.ndarray, np.ndarray]],
-    max_sym_disc_step: float = 0.01,
-    unit_scale: float = 1.0,
-) -> np.ndarray:
-    """Symmetry transformations from parsed symmetries -> ``(K, 4, 4)``, identity first.
-
-    ``discrete: (D, 4, 4)``; ``continuous``: ``(axis (3,), offset (3,))`` pairs, the offset in the
-    unit of the discrete translations. Each discrete symmetry (and the identity) is composed with
-    each continuous one, discretised in steps of at most ``max_sym_disc_step`` rad. The
-    translations of the result are multiplied by ``unit_scale`` (e.g. 1000: metres -> BOP's mm;
-    ``offset - R @ offset`` is linear in the offset, so scaling the result equals scaling the input).
-    """
-    disc = [np.eye(4), *np.asarray(discrete, dtype=np.float64).reshape(-1, 4, 4)]
-    cont = []
-    if len(continuous):
-        if not max_sym_disc_step > 0:
-            raise ValueError(f"max_sym_disc_step must be positive, got {max_sym_disc_step}")
-        n = int(np.ceil(np.pi / max_sym_disc_step))
-        for axis, offset in continuous:
-            R = axis_angle_to_matrix(axis, 2.0 * np.pi * np.arange(n) / n)  # (n, 3, 3)
-            t = offset - R @ offset  # rotation about the axis through ``offset``
-            cont.extend(compose_rt(R[i], t[i]) for i in range(n))
-    out = np.stack(disc) if not cont else np.stack([c @ d for d in disc for c in cont])
-    out[:, :3, 3] *= float(unit_scale)
-    return out
 
 
 def _syms(syms: np.ndarray | None) -> np.ndarray:

@@ -12,7 +12,7 @@ import torch
 from .rotations import check_trailing_shape
 from .transforms import Array, as_backend_array, object_to_camera, torch_target
 
-__all__ = ["BOX_CORNER_SIGNS", "aabb_iou_3d", "box_axes", "box_corners", "transform_box"]
+__all__ = ["BOX_CORNER_SIGNS", "aabb_iou_3d", "box_axes", "box_corners", "model_box", "transform_box"]
 
 #: Corner sign pattern of NOCS ``get_3d_bbox`` (hughw19/NOCS_CVPR2019 utils.py), row i =
 #: signs of corner i; corners are ``BOX_CORNER_SIGNS * size / 2``.
@@ -61,6 +61,24 @@ def box_axes(size: Array, length: float = 0.5) -> Array:
     check_trailing_shape(size, "size", (3,))
     pts = np.concatenate([np.zeros((1, 3)), np.eye(3)], axis=0)
     return _const(pts, size) * (size[..., None, :] * length)
+
+
+def model_box(points: Array) -> tuple[Array, Array]:
+    """The tight axis-aligned box of model points: ``points: (..., M, 3)`` ->
+    ``(centre (..., 3), size (..., 3))`` with ``centre = (min + max) / 2`` and ``size = max - min``.
+
+    Instance-level refinement poses this box's centre (any model origin works); the size is the
+    one a 9-DoF result reports.
+    """
+    p = as_backend_array(points, "points", torch_target(points))
+    check_trailing_shape(p, "points", (3,))
+    if p.ndim < 2 or p.shape[-2] == 0:
+        raise ValueError(f"points must have shape (..., M, 3) with M >= 1, got {tuple(p.shape)}")
+    if isinstance(p, torch.Tensor):
+        lo, hi = p.amin(-2), p.amax(-2)
+    else:
+        lo, hi = p.min(-2), p.max(-2)
+    return (lo + hi) / 2, hi - lo
 
 
 def transform_box(size: Array, R: Array, t: Array) -> Array:

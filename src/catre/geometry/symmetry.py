@@ -7,10 +7,19 @@ handle is not visible; camera and laptop are not (DESIGN.md §4, §7). Numpy fun
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
-from .rotations import as_float_array, as_float_tensor, check_trailing_shape, rotation_about_axis
+from .rotations import (
+    as_float_array,
+    as_float_tensor,
+    axis_angle_to_matrix,
+    check_trailing_shape,
+    rotation_about_axis,
+)
+from .transforms import compose_rt
 
 Array = np.ndarray | torch.Tensor
 
@@ -24,6 +33,7 @@ __all__ = [
     "is_symmetric",
     "symmetric_angle",
     "symmetric_angle_torch",
+    "symmetry_transforms",
     "y_symmetry_rotations",
 ]
 
@@ -138,3 +148,32 @@ def symmetric_angle_torch(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     y1, y2 = torch.broadcast_tensors(R1[..., :, 1], R2[..., :, 1])
     cross = torch.linalg.cross(y1, y2, dim=-1)
     return torch.atan2(torch.linalg.vector_norm(cross, dim=-1), (y1 * y2).sum(-1))
+
+
+def symmetry_transforms(
+    discrete: np.ndarray,
+    continuous: Sequence[tuple[np.ndarray, np.ndarray]],
+    max_sym_disc_step: float = 0.01,
+    unit_scale: float = 1.0,
+) -> np.ndarray:
+    """Symmetry transformations from parsed symmetries -> ``(K, 4, 4)``, identity first.
+
+    ``discrete: (D, 4, 4)``; ``continuous``: ``(axis (3,), offset (3,))`` pairs, the offset in the
+    unit of the discrete translations. Each discrete symmetry (and the identity) is composed with
+    each continuous one, discretised in steps of at most ``max_sym_disc_step`` rad. The
+    translations of the result are multiplied by ``unit_scale`` (e.g. 1000: metres -> BOP's mm;
+    ``offset - R @ offset`` is linear in the offset, so scaling the result equals scaling the input).
+    """
+    disc = [np.eye(4), *np.asarray(discrete, dtype=np.float64).reshape(-1, 4, 4)]
+    cont = []
+    if len(continuous):
+        if not max_sym_disc_step > 0:
+            raise ValueError(f"max_sym_disc_step must be positive, got {max_sym_disc_step}")
+        n = int(np.ceil(np.pi / max_sym_disc_step))
+        for axis, offset in continuous:
+            R = axis_angle_to_matrix(axis, 2.0 * np.pi * np.arange(n) / n)  # (n, 3, 3)
+            t = offset - R @ offset  # rotation about the axis through ``offset``
+            cont.extend(compose_rt(R[i], t[i]) for i in range(n))
+    out = np.stack(disc) if not cont else np.stack([c @ d for d in disc for c in cont])
+    out[:, :3, 3] *= float(unit_scale)
+    return out

@@ -33,15 +33,17 @@ class Deltas(NamedTuple):
 
 
 def focalize(
-    obs: torch.Tensor, prior: torch.Tensor, pose: Pose, centre: bool = True
+    obs: torch.Tensor, prior: torch.Tensor, pose: Pose, centre: bool = True, scale: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Put both clouds in the frame of the current estimate (DESIGN.md §2).
 
     ``obs: (B, N_o, 3)`` camera-frame points, ``prior: (B, N_p, 3)`` normalised prior.
     Returns ``O_hat = O - t`` and ``P_hat = R (s * p)``; with ``centre=False`` (the
-    no-focalization ablation) ``O`` and ``R (s * p) + t``.
+    no-focalization ablation) ``O`` and ``R (s * p) + t``. ``scale=False`` (instance level: the
+    prior is the model's points in metres) gives ``P_hat = R p``.
     """
-    prior_hat = torch.matmul(prior * pose.s[:, None, :], pose.R.transpose(1, 2))
+    prior = prior * pose.s[:, None, :] if scale else prior
+    prior_hat = torch.matmul(prior, pose.R.transpose(1, 2))
     if centre:
         return obs - pose.t[:, None, :], prior_hat
     return obs, prior_hat + pose.t[:, None, :]
@@ -56,7 +58,9 @@ class CATRE(nn.Module):
     """The CATRE refiner network (parameter names follow the reference implementation).
 
     ``pcl_net`` (shared PointNet), ``rot_head.rot_head_{x,y}`` and ``ts_head``; with
-    ``share_encoder=False`` a second encoder ``prior_net`` encodes the prior.
+    ``share_encoder=False`` a second encoder ``prior_net`` encodes the prior. The instance-level
+    network (``config.level == "instance"``) has the same names without ``ts_head.fc_s``: its
+    T-Head predicts the translation only, and ``pose.s`` (the model's box) passes unchanged.
     """
 
     def __init__(self, config: CatreConfig | str = "catre") -> None:
@@ -80,11 +84,15 @@ class CATRE(nn.Module):
             single=cfg.rot_head == "single",
         )
         ts_in = cfg.feature_dim * (2 if cfg.ts_prior_feature else 1) + (3 if cfg.ts_init_size else 0)
-        self.ts_head = TSHead(ts_in, cfg.feat_dim, cfg.gn_groups, n_size=3 if cfg.ts_init_size else 0)
+        self.ts_head = TSHead(
+            ts_in, cfg.feat_dim, cfg.gn_groups, n_size=3 if cfg.ts_init_size else 0,
+            predict_size=not cfg.instance,
+        )  # fmt: skip
         init_head_weights(self.rot_head)
         init_head_weights(self.ts_head)
         nn.init.normal_(self.ts_head.fc_t.weight, std=0.01)
-        nn.init.normal_(self.ts_head.fc_s.weight, std=0.01)
+        if self.ts_head.fc_s is not None:
+            nn.init.normal_(self.ts_head.fc_s.weight, std=0.01)
 
     def encode(self, obs_hat: torch.Tensor, prior_hat: torch.Tensor):
         """Encode both clouds: returns ``(point_o, glob_o), (point_p, glob_p)``."""
@@ -118,6 +126,8 @@ class CATRE(nn.Module):
             pooled.append(s_init)
         ts_dtype = self.ts_head.fc_t.weight.dtype
         t_delta, s_delta = self.ts_head(torch.cat([x.to(ts_dtype) for x in pooled], dim=1))
+        if s_delta is None:  # the instance-level T-Head: the size is the model's, fixed
+            s_delta = torch.zeros_like(t_delta)
         rot6d = self.rot_head(
             torch.cat([point_o, point_p], dim=1),
             torch.stack([glob_o, glob_p], dim=1),
@@ -129,7 +139,8 @@ class CATRE(nn.Module):
 
     def step(self, obs: torch.Tensor, prior: torch.Tensor, pose: Pose) -> tuple[Pose, Deltas]:
         """One refinement iteration from camera-frame ``obs: (B, N_o, 3)`` and ``prior: (B, N_p, 3)``."""
-        obs_hat, prior_hat = focalize(obs, prior, pose, centre=self.config.focalize)
+        cfg = self.config
+        obs_hat, prior_hat = focalize(obs, prior, pose, centre=cfg.focalize, scale=not cfg.instance)
         deltas = self(obs_hat, prior_hat, pose.s)
         return apply_deltas(pose, deltas), deltas
 

@@ -176,6 +176,47 @@ def convert_official(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     return save_checkpoint(dst, model, extra={"source": f"official CATRE checkpoint {Path(src).name}"})
 
 
+def transfer_weights(src: CATRE, dst: CATRE) -> list[str]:
+    """Start ``dst`` from the weights of a network of another config (fine-tuning a category-level
+    network into an instance-level one, or to other point counts); returns what was adapted.
+
+    Tensors of equal shape are copied. ``rot_head.*.conv_p`` (one weight per point index) keeps
+    the first weights of the observed and of the prior part (as many as both networks have),
+    rescaled so that each part's total weight stays the same (the rest are zero); the TS-Head's
+    first layer keeps its feature columns and drops (or zero-fills) the ``s_init`` columns.
+    ``dst`` parameters without a counterpart keep their initialisation.
+    """
+    cs, cd = src.config, dst.config
+    have = src.state_dict()
+    out = dst.state_dict()
+    notes = []
+    for k, v in out.items():
+        w = have.get(k)
+        if w is None:
+            notes.append(f"{k}: not in the source, initialised")
+        elif w.shape == v.shape:
+            out[k] = w.clone()
+        elif k.endswith("conv_p.weight"):
+            n_o = min(cs.n_obs, cd.n_obs)
+            new = torch.zeros_like(v)
+            new[:, :n_o] = w[:, :n_o] * (cs.n_obs / n_o)  # the copied weights carry the whole total
+            n_p = min(cs.n_prior, cd.n_prior)
+            new[:, cd.n_obs : cd.n_obs + n_p] = w[:, cs.n_obs : cs.n_obs + n_p] * (cs.n_prior / n_p)
+            out[k] = new
+            notes.append(f"{k}: {tuple(w.shape)} -> {tuple(v.shape)} (per-point weights rescaled)")
+        elif k == "ts_head.linears.0.weight" and w.shape[0] == v.shape[0]:
+            n = min(w.shape[1], v.shape[1])
+            new = torch.zeros_like(v)
+            new[:, :n] = w[:, :n]
+            out[k] = new
+            notes.append(f"{k}: {tuple(w.shape)} -> {tuple(v.shape)} (s_init columns)")
+        else:
+            notes.append(f"{k}: shape {tuple(w.shape)} in the source, {tuple(v.shape)} here: initialised")
+    dst.load_state_dict(out)
+    notes += [f"{k}: not used here" for k in have if k not in out]
+    return notes
+
+
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     """Hex SHA-256 of a file."""
     h = hashlib.sha256()

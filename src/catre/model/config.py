@@ -8,6 +8,8 @@ from typing import Any, Literal
 
 RotHeadType = Literal["two_branch", "single"]
 RotPool = Literal["conv_p", "max", "avg"]
+Level = Literal["category", "instance"]
+InstancePrior = Literal["fps", "box"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,12 @@ class CatreConfig:
     ts_prior_feature: bool = False  # TS-Head also sees the max-pooled prior feature
     ts_init_size: bool = True  # TS-Head sees s_init
     focalize: bool = True  # False: camera-frame inputs (no centring on t_init)
+    # "instance": the paper's instance-level network (supplementary): the prior is the object's
+    # own model points in metres (P_hat = R p, no size), the TS-Head is a T-Head (no size input
+    # or output); ``instance_prior`` says how the refiner derives the prior from the model:
+    # ``n_prior`` farthest points ("fps") or the 8 corners of its tight box ("box").
+    level: Level = "category"
+    instance_prior: InstancePrior = "fps"
     global_dim: int = 1024
     point_dim: int = 64
     feat_dim: int = 256
@@ -45,6 +53,16 @@ class CatreConfig:
             raise ValueError(f"CatreConfig.rot_head must be 'two_branch' or 'single', got {self.rot_head!r}")
         if self.rot_pool not in ("conv_p", "max", "avg"):
             raise ValueError(f"CatreConfig.rot_pool must be 'conv_p', 'max' or 'avg', got {self.rot_pool!r}")
+        if self.level not in ("category", "instance"):
+            raise ValueError(f"CatreConfig.level must be 'category' or 'instance', got {self.level!r}")
+        if self.instance_prior not in ("fps", "box"):
+            raise ValueError(
+                f"CatreConfig.instance_prior must be 'fps' or 'box', got {self.instance_prior!r}"
+            )
+        if self.level == "instance" and self.ts_init_size:
+            raise ValueError("CatreConfig: an instance-level network has no size input (ts_init_size=False)")
+        if self.level == "instance" and self.instance_prior == "box" and self.n_prior != 8:
+            raise ValueError(f"CatreConfig: the box prior has 8 points, got n_prior={self.n_prior}")
         if self.feat_dim % self.gn_groups:
             raise ValueError(f"feat_dim {self.feat_dim} is not divisible by gn_groups {self.gn_groups}")
 
@@ -57,6 +75,11 @@ class CatreConfig:
     def n_points(self) -> int:
         """N_o + N_p: the point-index length that ``conv_p`` is tied to."""
         return self.n_obs + self.n_prior
+
+    @property
+    def instance(self) -> bool:
+        """True for the instance-level network (no size; the prior is the object's own model)."""
+        return self.level == "instance"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -74,6 +97,8 @@ class CatreConfig:
 
 
 _PAPER = CatreConfig()
+#: The paper's instance-level network (LM): 128 FPS model points as the prior, no size.
+_INSTANCE = _PAPER.replace(n_prior=128, level="instance", ts_init_size=False)
 
 #: Named configurations: the paper's model and the network ablations it reports (DESIGN.md §3).
 #: Prior-type ablations (box corners, axis points) are data choices with a matching ``n_prior``.
@@ -91,6 +116,10 @@ MODEL_CONFIGS: dict[str, CatreConfig] = {
     "catre_no_tnet": _PAPER.replace(input_transform=False, feature_transform=False),
     "catre_512": _PAPER.replace(n_obs=512, n_prior=512),
     "catre_256": _PAPER.replace(n_obs=256, n_prior=256),
+    "catre_instance": _INSTANCE,
+    "catre_instance_box": _INSTANCE.replace(n_prior=8, instance_prior="box"),
+    "catre_instance_256": _INSTANCE.replace(n_obs=256),
+    "catre_instance_256_box": _INSTANCE.replace(n_obs=256, n_prior=8, instance_prior="box"),
 }
 
 

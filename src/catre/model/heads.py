@@ -111,10 +111,19 @@ class TSHead(nn.Module):
     """MLP on the pooled feature (+ s_init): ``x: (B, in_dim) -> (t_delta (B, 3), s_delta (B, 3))``.
 
     ``n_size``: how many of the last input columns are ``s_init`` (3, or 0 without it). See
-    :meth:`set_size_gain` for the training-time gain on those columns.
+    :meth:`set_size_gain` for the training-time gain on those columns. ``predict_size=False`` is
+    the instance-level T-Head: no ``fc_s`` (state dict ``linears.*`` and ``fc_t.*`` only) and
+    ``s_delta`` is None.
     """
 
-    def __init__(self, in_dim: int, feat_dim: int = 256, gn_groups: int = 32, n_size: int = 3) -> None:
+    def __init__(
+        self,
+        in_dim: int,
+        feat_dim: int = 256,
+        gn_groups: int = 32,
+        n_size: int = 3,
+        predict_size: bool = True,
+    ) -> None:
         super().__init__()
         self.n_size = n_size
         self.size_gain = 1.0
@@ -131,7 +140,7 @@ class TSHead(nn.Module):
             ]
         )
         self.fc_t = nn.Linear(feat_dim, 3)
-        self.fc_s = nn.Linear(feat_dim, 3)
+        self.fc_s = nn.Linear(feat_dim, 3) if predict_size else None
 
     def set_size_gain(self, gain: float) -> None:
         """Feed ``gain * s_init`` instead of ``s_init``, keeping the function unchanged.
@@ -151,12 +160,12 @@ class TSHead(nn.Module):
                 self.linears[0].weight[:, -self.n_size :] *= self.size_gain / gain
         self.size_gain = gain
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.size_gain != 1.0 and self.n_size:
             x = torch.cat([x[:, : -self.n_size], x[:, -self.n_size :] * self.size_gain], dim=1)
         for layer in self.linears:
             x = layer(x)
-        return self.fc_t(x), self.fc_s(x)
+        return self.fc_t(x), None if self.fc_s is None else self.fc_s(x)
 
 
 def _scale_size_columns(module: TSHead, state: dict, prefix: str, factor: float) -> None:

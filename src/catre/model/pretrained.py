@@ -26,16 +26,17 @@ REGISTRY: dict[str, PretrainedEntry] = {
         filename="catre_synth_256.pt",
         sha256="ac22a46e9205d99337bc114323078781790f64e7a85f437a741a1c88edb35093",
         description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes on a 2-core "
-        "CPU: stage 4 (catre_synth_256_stage4) fine-tuned 2000 steps with detector-like masks, "
+        "CPU: stage 4 fine-tuned 2000 steps with detector-like masks, "
         "5-20 % size errors and the TS-Head size gain (configs/synth_cpu_size.yaml); fp16 storage",
     ),
-    "catre_synth_256_stage4": PretrainedEntry(
-        name="catre_synth_256_stage4",
-        filename="catre_synth_256_stage4.pt",
-        sha256="baced7709f5b7adede0db0d32cf49f1b8c5cfd154e70f5fb020e25cc84ede48f",
-        description="the previous release (catre_256): 5176 steps (configs/synth_cpu.yaml), 5000 "
-        "(configs/synth_cpu_rot.yaml), then 658 and 2700 with 4 iterations per sample; exact masks "
-        "only, sizes not refined, steadier rotation when tracking (MODEL_CARD.md); fp16 storage",
+    "catre_instance": PretrainedEntry(
+        name="catre_instance",
+        filename="catre_instance_256.pt",
+        sha256="cc9b9b5c86642a713fc6c5256ccb5809d2780c07497d0b580bb18b83b1213a7a",
+        description="catre_instance_256 (instance level: N_o = 256, 128 FPS model points as the prior, "
+        "no size): the category-level release's encoder and Rot-Head fine-tuned 1800 steps on the "
+        "training objects' own models with detector-like masks and PoseCNN-like init errors "
+        "(configs/synth_cpu_instance.yaml); fp16 storage",
     ),
 }
 DEFAULT: str | None = "catre_synth_256"

@@ -2,25 +2,28 @@
 
 - :func:`refine_dataset` (``catre refine``, ``catre baseline``): a NOCS-layout data set, any
   method (:func:`make_refiner`: CATRE, ICP, none) on identical inputs.
-- :func:`refine_bop` / :func:`evaluate_bop` (``catre refine --format bop``, ``catre eval bop``).
+- :func:`refine_bop` / :func:`evaluate_bop` / :func:`evaluate_add` (``catre refine --format bop``,
+  ``catre eval bop [--add]``).
 - :func:`track_sequences` (``catre track``).
 - :func:`run_demo` (``catre demo``).
 
 The command line (:mod:`catre.cli`) only parses arguments, calls one of these and prints.
 """
 
-from .bop import BopEvalReport, evaluate_bop, parse_categories, refine_bop
+from .bop import AddReport, BopEvalReport, evaluate_add, evaluate_bop, parse_categories, refine_bop
 from .demo import DemoReport, run_demo
 from .refine import METHODS, FrameOutcome, RefineReport, make_refiner, refine_dataset, refine_inits
 from .track import TrackRunReport, sequences, track_sequences
 
 __all__ = [
     "METHODS",
+    "AddReport",
     "BopEvalReport",
     "DemoReport",
     "FrameOutcome",
     "RefineReport",
     "TrackRunReport",
+    "evaluate_add",
     "evaluate_bop",
     "make_refiner",
     "parse_categories",

@@ -14,7 +14,12 @@ rows, all objects are refined in one batch:
   moves back (the refined size is not part of a BOP pose; it is kept in ``refine_info.json``);
 - the prior is the object's own model (``prior="instance"``: points on its surface, normalised
   into the unit box by the model box) or a bundled category prior (``prior="category"``, naming
-  every object's category with ``categories``, ``["1=mug", ...]``).
+  every object's category with ``categories``, ``["1=mug", ...]``). With an instance-level
+  refiner (``catre_instance``, ``catre_instance_box``; ``prior`` "instance" or "box") the points
+  stay in metres and the network derives its FPS or box-corner prior from them;
+- ``masks="mask_visib"`` (the gt visible masks, default) or another mask folder of the split
+  with the same file names, e.g. ``mask_det`` (the detector-like masks of ``catre synth --format
+  bop``).
 
 Output (``out``): ``results.csv`` (BOP19: refined poses, the init's score, ``time`` = the image's
 observation + refinement seconds; rows of objects that were not refined keep the init pose
@@ -30,6 +35,7 @@ report a wrong number.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections import Counter
@@ -43,7 +49,7 @@ import numpy as np
 from ..refiner import FrameRefiner
 from .refine import RefineReport, refine_inits
 
-__all__ = ["BopEvalReport", "evaluate_bop", "parse_categories", "refine_bop"]
+__all__ = ["AddReport", "BopEvalReport", "evaluate_add", "evaluate_bop", "parse_categories", "refine_bop"]
 
 
 def parse_categories(items: Sequence[str] | None, known_ids: Sequence[int]) -> dict[int, str]:
@@ -95,8 +101,9 @@ def refine_bop(
     out: str | os.PathLike[str],
     refiner: FrameRefiner,
     *,
-    prior: Literal["instance", "category"] = "instance",
+    prior: Literal["instance", "box", "category"] = "instance",
     categories: Sequence[str] | None = None,
+    masks: str = "mask_visib",
     iters: int | None = None,
     vis: int = 0,
     progress: bool = True,
@@ -127,8 +134,18 @@ def refine_bop(
     from ..data.types import ReadReport
     from ..viz.draw import save_annotated
 
-    if prior not in ("instance", "category"):
-        raise ValueError(f"prior must be 'instance' or 'category', got {prior!r}")
+    if prior not in ("instance", "box", "category"):
+        raise ValueError(f"prior must be 'instance', 'box' or 'category', got {prior!r}")
+    if refiner.instance and prior == "category":
+        raise ValueError(
+            f"prior='category': {refiner.name} is an instance-level refiner; use 'instance' or 'box'"
+        )
+    if not refiner.instance and prior == "box":
+        raise ValueError("prior='box' needs an instance-level box-prior model (catre_instance_box)")
+    kind = getattr(getattr(refiner, "config", None), "instance_prior", "fps")  # ICP: the model itself
+    if refiner.instance and (prior == "box") != (kind == "box"):
+        have = "the box-corner prior" if kind == "box" else "the FPS prior (--prior instance)"
+        raise ValueError(f"prior={prior!r}: the model was trained with {have}")
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
     iters = refiner.resolve_iters(iters)
@@ -148,9 +165,13 @@ def refine_bop(
                 f"--prior category needs --category OBJ_ID=NAME for every object; missing obj_id(s) {missing}"
             )
     n_prior = refiner.n_prior or 1024
-    priors = (
-        _instance_priors(models_dir, infos, obj_ids, n_prior, refiner.seed) if prior == "instance" else None
-    )
+    if refiner.instance:  # the model in metres; the refiner takes its FPS / box prior from it
+        unit = _instance_priors(models_dir, infos, obj_ids, 1024, refiner.seed)
+        priors = {oid: (p * infos[oid].size).astype(np.float32) for oid, p in unit.items()}
+    elif prior == "instance":
+        priors = _instance_priors(models_dir, infos, obj_ids, n_prior, refiner.seed)
+    else:
+        priors = None
     out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
                        device=str(getattr(refiner, "device", "cpu")),
@@ -166,7 +187,8 @@ def refine_bop(
         try:
             if scene_id not in scenes:
                 scenes[scene_id] = read_bop_scene(split / f"{scene_id:06d}")
-            frame = read_bop_frame(scenes[scene_id], im_id, infos, names=names, report=read_report)
+            frame = read_bop_frame(scenes[scene_id], im_id, infos, names=names, report=read_report,
+                                   mask_dir=masks)  # fmt: skip
             pri = np.stack([priors[o.class_id] for o in f.objects]) if priors is not None else None
             res = refine_inits(refiner, f, frame, iters, prior=pri)
         except (ValueError, FileNotFoundError) as exc:
@@ -221,6 +243,7 @@ def refine_bop(
         "models": str(models_dir),
         "init": str(init),
         "prior": prior,
+        "masks": masks,
         "categories": {str(k): v for k, v in sorted(names.items())},
         "iters": iters,
         "n_obs": refiner.n_obs,
@@ -408,3 +431,86 @@ def evaluate_bop(
     if per_object:
         rows += [(f"obj {o}", s) for o, s in summary["per_object"].items()]
     return BopEvalReport(summary, unused, rows)
+
+
+@dataclass
+class AddReport:
+    """What :func:`evaluate_add` measured (the instance-level metrics of LM / YCB-V).
+
+    Attributes:
+        summary: ``add_01d`` (recall of ADD(-S) < 0.1 x diameter, %), ``auc`` (AUC of ADD(-S) for
+            thresholds 0-10 cm, %), ``median_mm`` (over the gts with an estimate), ``n_gt``,
+            ``n_missing`` (gts without an estimate: failures in the recall and the AUC).
+        per_object: the same per obj_id.
+        errors: ``(n_gt,)`` ADD(-S) error of every gt in mm (inf where no estimate).
+    """
+
+    summary: dict[str, float]
+    per_object: dict[int, dict[str, float]]
+    errors: np.ndarray
+
+
+def evaluate_add(
+    results: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    models: str | os.PathLike[str],
+    *,
+    visib_min: float = 0.1,
+    progress: bool = True,
+) -> AddReport:
+    """ADD (ADD-S for objects with symmetries in ``models_info``) of the BOP19 CSV ``results``.
+
+    Every gt instance with ``visib_fract >= visib_min`` takes the highest-scored estimate of its
+    obj_id in its image (one estimate per gt, as in the LM protocol); a gt without one is a
+    failure. Errors in mm on the model's vertices; recall at 0.1 x the model diameter and the AUC
+    of the accuracy curve for thresholds 0-100 mm (:func:`catre.eval.pose.auc_add`).
+    """
+    from tqdm import tqdm
+
+    from ..data.bop import list_bop_frames, read_bop_gt, read_bop_scene
+    from ..data.bop_results import group_by_image, read_bop_results
+    from ..eval.pose import add, add_accuracy, adds, auc_add
+
+    split, models_dir = Path(data), Path(models)
+    if not split.is_dir():
+        raise FileNotFoundError(f"--data directory not found: {split}")
+    ests = read_bop_results(results)
+    by_image = group_by_image(ests)
+    rows: list[tuple[int, float, float]] = []  # obj_id, error mm, diameter mm
+    gts: dict[tuple[int, int], list[Any]] = {}
+    scenes: dict[Path, Any] = {}
+    for sd, im in list_bop_frames(split):
+        if sd not in scenes:
+            scenes[sd] = read_bop_scene(sd)
+        sc = scenes[sd]
+        gts[(int(sd.name), im)] = [g for g in read_bop_gt(sc, im)
+                                   if g.visib_fract is None or g.visib_fract >= visib_min]  # fmt: skip
+    obj_ids = {g.obj_id for lst in gts.values() for g in lst}
+    if not obj_ids:
+        raise ValueError(f"{split}: no gt instance (visib_fract >= {visib_min}) to evaluate")
+    objs = _bop_models(models_dir, obj_ids, with_mesh=False)
+    for key, gt in tqdm(gts.items(), desc="catre eval add", unit="image", disable=not progress):
+        cand = [ests[i] for i in by_image.get(key, [])]
+        for g in gt:
+            mine = [e for e in cand if e.obj_id == g.obj_id]
+            o = objs[g.obj_id]
+            if not mine:
+                rows.append((g.obj_id, math.inf, o.diameter))
+                continue
+            e = max(mine, key=lambda x: x.score)
+            fn = adds if len(o.syms) > 1 else add
+            rows.append((g.obj_id, fn(e.R, e.t, g.R, g.t, o.points), o.diameter))
+
+    def summarise(sel: list[tuple[int, float, float]]) -> dict[str, float]:
+        err = np.array([r[1] for r in sel])
+        dia = np.array([r[2] for r in sel])
+        return {
+            "add_01d": 100.0 * add_accuracy(err, dia, 0.1),
+            "auc": 100.0 * auc_add(err, max_threshold=100.0),
+            "median_mm": float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any() else math.nan,
+            "n_gt": float(len(sel)),
+            "n_missing": float(np.sum(~np.isfinite(err))),
+        }
+
+    per_obj = {oid: summarise([r for r in rows if r[0] == oid]) for oid in sorted(obj_ids)}
+    return AddReport(summarise(rows), per_obj, np.array([r[1] for r in rows]))

@@ -131,6 +131,7 @@ def _make(
         max_iter=icp_max_iter,
         n_obs=n_obs or model.config.n_obs,  # type: ignore[union-attr]
         seed=seed,
+        instance=model is not None and model.config.instance,
     )
 
 
@@ -217,7 +218,7 @@ def refine_inits(
             [objs[i].category for i in sel],
             init[0][sel],
             init[1][sel],
-            init[2][sel],
+            None if refiner.instance else init[2][sel],  # instance level: the model's box
             iters,
             depth_scale=frame.depth_scale,
             prior=None if prior is None else prior[sel],
@@ -407,6 +408,11 @@ def refine_dataset(
 
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
+    if refiner.instance:
+        raise ValueError(
+            f"{refiner.name} is an instance-level refiner: it needs each object's CAD model, which NOCS "
+            "data sets do not carry; refine BOP data (--format bop) with it"
+        )
     iters = refiner.resolve_iters(iters)
     root = Path(data) if data is not None else None
     if root is not None and not root.is_dir():

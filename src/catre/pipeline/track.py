@@ -177,6 +177,8 @@ def track_sequences(
         raise ValueError(f"jitter must be 'captra' or 'none', got {jitter!r}")
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
+    if refiner.instance:
+        raise ValueError(f"{refiner.name} is an instance-level refiner; tracking needs a category-level one")
     iters = refiner.resolve_iters(iters)
     root, seqs = sequences(data)
     rep = TrackRunReport(Path(out), sequences=len(seqs))

@@ -67,7 +67,8 @@ def augment_batch(
     """Pose augmentation of a training batch (returns a new dict; inputs are not modified).
 
     Keys used: ``points (B, N, 3)``, ``R (B, 3, 3)``, ``t (B, 3)``, ``size (B, 3)``, ``R_init``,
-    ``t_init``, ``size_init``, ``symmetric (B,)``.
+    ``t_init``, ``size_init``, ``symmetric (B,)``; at the instance level also ``prior``,
+    ``model_points`` and ``sym_t`` (the model is the object: it is stretched with it).
 
     - stretch (prob ``stretch_prob``): the object is scaled per object axis by factors in
       ``stretch_range`` -- points (in the gt object frame), gt size and init size together; x and z
@@ -93,6 +94,9 @@ def augment_batch(
     out["size"] = s * f
     if "size_init" in batch:
         out["size_init"] = batch["size_init"] * f
+    if "model_points" in batch:  # instance level: the prior is the object's own model, stretched too
+        for k in ("prior", "model_points", "sym_t"):  # sym_t: x and z share f on symmetric objects
+            out[k] = batch[k] * f[:, None]
 
     apply_rt = rand(B) < rt_prob
     ang = (2 * rand(B, 3) - 1) * np.deg2rad(rot_deg)

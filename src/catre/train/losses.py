@@ -91,6 +91,46 @@ def catre_losses(
     return out
 
 
+def instance_losses(
+    R_est: torch.Tensor,
+    t_est: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    points: torch.Tensor,
+    sym_R: torch.Tensor,
+    sym_t: torch.Tensor,
+    weights: LossWeights | None = None,
+) -> dict[str, torch.Tensor]:
+    """The instance-level loss of the paper's supplementary: ``L = L_pm + L_R + L_t``.
+
+    ``L_pm = mean_x |(R_gt x + t_gt) - (R_est x + t_est)|_1`` over the model points
+    ``points: (B, N, 3)`` (metres, model frame), ``L_R = (3 - tr(R_gt R_est^T)) / 4``,
+    ``L_t = |t_gt - t_est|_1``. Symmetric objects as in BOP: the ground truth is first replaced by
+    the symmetric pose ``[R_gt | t_gt] @ S_k`` closest to the estimate in ``L_pm`` (chosen without
+    gradient), with ``sym_R: (B, K, 3, 3)``, ``sym_t: (B, K, 3)`` the model's symmetries (identity
+    first; pad with identities). ``R_*: (B, 3, 3)``, ``t_*: (B, 3)``.
+    """
+    w = weights or LossWeights()
+    R_cand = torch.matmul(R_gt[:, None], sym_R)  # (B, K, 3, 3)
+    t_cand = t_gt[:, None] + torch.einsum("bij,bkj->bki", R_gt, sym_t)  # (B, K, 3)
+    est = torch.matmul(points, R_est.transpose(1, 2)) + t_est[:, None]  # (B, N, 3)
+    with torch.no_grad():
+        tgt = torch.matmul(points[:, None], R_cand.transpose(2, 3)) + t_cand[:, :, None]  # (B, K, N, 3)
+        k = (tgt - est.detach()[:, None]).abs().sum(-1).mean(-1).argmin(dim=1)  # (B,)
+    b = torch.arange(len(k), device=k.device)
+    R_match, t_match = R_cand[b, k], t_cand[b, k]
+    out: dict[str, torch.Tensor] = {}
+    if w.pm:
+        tgt = torch.matmul(points, R_match.transpose(1, 2)) + t_match[:, None]
+        out["loss_pm"] = w.pm * (est - tgt).abs().sum(-1).mean()
+    if w.rot:
+        tr = torch.einsum("bij,bij->b", R_est, R_match)
+        out["loss_rot"] = w.rot * ((3.0 - tr) / 4.0).mean()
+    if w.trans:
+        out["loss_t"] = w.trans * (t_est - t_match).abs().sum(-1).mean()
+    return out
+
+
 def total_loss(terms: Mapping[str, torch.Tensor]) -> torch.Tensor:
     """The sum of the loss terms."""
     return torch.stack(list(terms.values())).sum()

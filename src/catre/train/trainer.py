@@ -31,12 +31,19 @@ from torch.utils.data import DataLoader
 
 from ..checks import check_device
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
+from ..data.nocs import read_instance_models
 from ..model.catre import CATRE, Pose
-from ..model.checkpoint import TRAIN_STATE_FORMAT, atomic_save, load_checkpoint, read_torch_file
+from ..model.checkpoint import (
+    TRAIN_STATE_FORMAT,
+    atomic_save,
+    load_checkpoint,
+    read_torch_file,
+    transfer_weights,
+)
 from ..model.config import get_config
 from .augment import DepthAugment, augment_batch
 from .config import SplitSection, TrainConfig
-from .losses import LossWeights, catre_losses, total_loss
+from .losses import LossWeights, catre_losses, instance_losses, total_loss
 from .sampler import EpochBatchSampler
 from .schedule import lr_factor, train_iterations
 
@@ -86,8 +93,13 @@ class TrainStep(nn.Module):
         poses = self.net.iterate(batch["points"], batch["prior"], pose, iters=iters, detach=True)
         terms: dict[str, torch.Tensor] = {}
         for p in poses:
-            for k, v in catre_losses(*p, batch["R"], batch["t"], batch["size"], batch["prior"],
-                                     batch["symmetric"], self.weights).items():  # fmt: skip
+            if self.net.config.instance:
+                it = instance_losses(p.R, p.t, batch["R"], batch["t"], batch["model_points"], batch["sym_R"],
+                                     batch["sym_t"], self.weights)  # fmt: skip
+            else:
+                it = catre_losses(*p, batch["R"], batch["t"], batch["size"], batch["prior"],
+                                  batch["symmetric"], self.weights)  # fmt: skip
+            for k, v in it.items():
                 terms[k] = terms.get(k, 0.0) + v
         return total_loss(terms), {"terms": terms, "poses": poses}
 
@@ -150,10 +162,20 @@ def build_dataset(cfg: TrainConfig, split: SplitSection, root: Path, train: bool
         else None
     )
     source = NocsFrames(root, split.split_file, intrinsics=split.intrinsics)
+    model_cfg = get_config(cfg.model.name, **cfg.model.overrides)
+    instance = model_cfg.instance
+    if instance != (cfg.data.prior == "instance"):
+        raise ValueError(
+            f"data.prior={cfg.data.prior!r} does not fit model {cfg.model.name!r}: instance-level "
+            "networks train with data.prior=instance, category-level ones with a category prior"
+        )  # fmt: skip
     return ObjectSampleDataset(
         source, n_obs=n_obs, n_prior=n_prior, prior=cfg.data.prior, seed=seed, init_noise=noise,
         mean_shape_path=cfg.data.mean_shape_path, depth_augment=depth_aug,
         mask_noise=cfg.data.mask_noise if train and cfg.data.mask_noise else None,
+        instance_models=read_instance_models(root) if instance else None,
+        instance_prior=model_cfg.instance_prior,
+        include_categories=cfg.data.include_categories or None,
     )  # fmt: skip
 
 
@@ -284,7 +306,11 @@ class Trainer:
         net.ts_head.set_size_gain(cfg.model.ts_size_gain)
         if cfg.model.init:
             init_net, _ = load_checkpoint(cfg.model.init)
-            net.load_state_dict(init_net.state_dict())
+            if init_net.config.replace(meta={}) == model_cfg.replace(meta={}):
+                net.load_state_dict(init_net.state_dict())
+            else:  # another network (e.g. category -> instance level): what fits is transferred
+                for note in transfer_weights(init_net, net):
+                    log.info("model.init %s: %s", cfg.model.init, note)
         train_root = prepare_split(cfg.data.train, "train", d)
         ds = build_dataset(cfg, cfg.data.train, train_root, True, o.seed, model_cfg.n_obs, model_cfg.n_prior)
         per_epoch = EpochBatchSampler.batches_per_epoch(len(ds), o.batch_size, d.world)
