@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=40)
     ap.add_argument("--seed", type=int, default=7001)
     ap.add_argument("--fps", help="FPS-prior checkpoint (default: the shipped catre_instance)")
-    ap.add_argument("--box", help="box-prior checkpoint (default: catre_instance_box if shipped)")
+    ap.add_argument("--box", help="box-prior checkpoint (catre train synth_cpu_instance_box; not shipped)")
     ap.add_argument("--unseen", nargs=2, metavar=("CYL_PT", "BOX_PT"),
                     help="box-prior models trained on cylinders only and on boxes only")  # fmt: skip
     ap.add_argument("--masks", nargs="+", default=["mask_det", "mask_visib"],
@@ -65,11 +65,6 @@ def main() -> None:
     perturb_bop(split, models, init, "posecnn", seed=0, progress=False, overwrite=True)
     fps = load_checkpoint(args.fps)[0] if args.fps else load_pretrained("catre_instance")
     box = load_checkpoint(args.box)[0] if args.box else None
-    if box is None:
-        try:
-            box = load_pretrained("catre_instance_box")
-        except ValueError:
-            box = None
     runs: list[tuple[str, str, object, str, str]] = [("init (PoseCNN-like)", "none", fps, "instance", "")]
     for masks in args.masks:
         tag = {"mask_det": "detector-like masks", "mask_visib": "exact masks"}.get(masks, masks)

@@ -185,6 +185,21 @@ class FrameRefiner(abc.ABC):
         elif s is None:
             raise ValueError(f"s: {self.name} is a category-level refiner and needs the initial box size")
 
+    def _instance_inputs(
+        self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """Instance level, checked: ``(obs (B, N_o, 3), models (B, M, 3), centre (B, 3), size (B, 3),
+        R (B, 3, 3), t_box (B, 3), single)``; ``t_box = t + R centre`` poses the model's box centre
+        (a result goes back to the model origin with ``t - R centre``)."""
+        single = np.ndim(R) == 2
+        models = check_model_points(model_points, 1 if single else np.shape(R)[0])
+        centre, size = model_box(models)
+        R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
+        if len(models) != len(R0):
+            raise ValueError(f"prior holds {len(models)} model(s) but R holds {len(R0)} pose(s)")
+        obs = prepare_points(points, len(R0), single, self.n_obs, self.seed)
+        return obs, models, centre, size, R0, t0 + np.einsum("bij,bj->bi", R0, centre), single
+
     def resolve_iters(self, iters: int | float | None) -> int:
         """``iters`` checked (a whole number >= 1), or the refiner's default when None."""
         if iters is None:
@@ -553,19 +568,10 @@ class Refiner(FrameRefiner):
     def _refine_instance(self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike,
                          iters: int) -> RefineResult:  # fmt: skip
         """Instance level: pose the model's box centre, run the network, move back to the origin."""
-        n_models = np.shape(R)[0] if np.ndim(R) == 3 else 1
-        models = check_model_points(model_points, n_models)
-        centre, size = model_box(models)  # (B, 3) each
-        single = np.ndim(R) == 2
-        R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
-        B = len(R0)
-        if len(models) != B:
-            raise ValueError(f"prior holds {len(models)} model(s) but R holds {B} pose(s)")
-        obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
+        obs, models, centre, size, R0, t_box, single = self._instance_inputs(points, model_points, R, t)
         cfg = self.config
         pri = np.stack([instance_prior(m - c, cfg.instance_prior, cfg.n_prior, seed=self.seed)
                         for m, c in zip(models, centre, strict=True)])  # fmt: skip
-        t_box = t0 + np.einsum("bij,bj->bi", R0, centre)
         hist_R, hist_t, _ = self._run(obs, pri, R0, t_box, size, iters)
         hist_t -= np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
         s_out = size.astype(np.float32)

@@ -31,8 +31,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..checks import check_model_points, check_pose
-from ..geometry.boxes import model_box
+from ..checks import check_pose
 from ..geometry.fit import fit_score
 from ..refiner import ArrayLike, FrameRefiner, RefineResult, prepare_points
 
@@ -249,16 +248,10 @@ class IcpRefiner(FrameRefiner):
         self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike
     ) -> RefineResult:
         # The model, centred on its box and divided by it, is a side-1 prior posed at the box centre.
-        single = np.ndim(R) == 2
-        models = check_model_points(model_points, np.shape(R)[0] if not single else 1)
-        centre, size = model_box(models)
-        R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
+        obs, models, centre, size, R0, t_box, single = self._instance_inputs(points, model_points, R, t)
         B = len(R0)
-        if len(models) != B:
-            raise ValueError(f"prior holds {len(models)} model(s) but R holds {B} pose(s)")
-        obs = prepare_points(points, B, single, self.n_obs, self.seed)
         pri = (models - centre[:, None]) / size[:, None]
-        out = self._run(obs, pri, R0, t0 + np.einsum("bij,bj->bi", R0, centre), size, single)
+        out = self._run(obs, pri, R0, t_box, size, single)
         Rs, ts = out.R.reshape(B, 3, 3), out.t.reshape(B, 3)
         ts = (ts - np.einsum("bij,bj->bi", Rs, centre)).astype(np.float32)
         ts = ts[0] if single else ts

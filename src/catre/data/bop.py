@@ -455,6 +455,8 @@ def read_bop_frame(
     infos = sc.gt_info.get(im_id) if sc.gt_info is not None else None
     inst_mask = np.full((H, W), BOP_BACKGROUND, dtype=np.int32) if masks else None
     own_masks: dict[int, np.ndarray] = {}
+    if masks and gt_list and not (d / mask_dir).is_dir():
+        raise FileNotFoundError(f"{d / mask_dir}: no such mask folder")
     objects: list[ObjectAnnotation] = []
     for g, e in enumerate(gt_list):
         where = f"{d / 'scene_gt.json'} image {im_id} gt {g}"
@@ -469,8 +471,6 @@ def read_bop_frame(
         t_m2c = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c") * _MM
         check_rotations(R, f"{where}: cam_R_m2c")
         if inst_mask is not None:
-            if not (d / mask_dir).is_dir():
-                raise FileNotFoundError(f"{d / mask_dir}: no such mask folder")
             mp = d / mask_dir / f"{im_id:06d}_{g:06d}.png"
             m = _read_binary_mask(mp, (H, W))
             if not m.any():
