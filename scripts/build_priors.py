@@ -17,7 +17,8 @@ One 1024-point prior per category, the mean shape of many procedural instances
 
 Only this derived mean goes into the package, never the real data.
 
-Usage: ``PYTHONPATH=src python scripts/build_priors.py [--real PATH] [--out PATH]``
+Usage: ``python scripts/build_priors.py [--real PATH] [--out PATH] [--exclude NAME ...]``
+(``--exclude`` with another ``--out`` writes a variant for ``catre refine --priors``).
 """
 
 from __future__ import annotations
@@ -65,12 +66,20 @@ def mean_prior(
     return normalize_prior(fps_prior(pts, n, seed=seed))
 
 
-def build(real_path: Path | None, n_procedural: int = 48, seed: int = 0) -> dict[str, np.ndarray]:
-    """Priors per category: ``{category: (1024, 3) float32}``."""
+def build(
+    real_path: Path | None, n_procedural: int = 48, seed: int = 0, exclude: frozenset[str] = frozenset()
+) -> dict[str, np.ndarray]:
+    """Priors per category: ``{category: (1024, 3) float32}``; ``exclude``: real instance names
+    left out (e.g. the held-out instances of the real-shape test)."""
     real: dict[str, list[np.ndarray]] = {c: [] for c in CATEGORIES}
     if real_path is not None:
-        for m in load_point_models(real_path):
-            real[m.category].append(normalize_prior(m.points))
+        models = load_point_models(real_path)
+        unknown = sorted(exclude - {m.name for m in models})
+        if unknown:
+            raise SystemExit(f"--exclude: {unknown} are not instances of {real_path}")
+        for m in models:
+            if m.name not in exclude:
+                real[m.category].append(normalize_prior(m.points))
     out = {}
     for ci, cat in enumerate(CATEGORIES):
         proc = []
@@ -88,11 +97,14 @@ def main() -> None:
     ap.add_argument("--real", default=str(_REPO.parent / "shared/data/nocs/real_train_spd.pkl"))
     ap.add_argument("--out", default=str(_REPO / "src/catre/assets/priors/priors.npz"))
     ap.add_argument("--procedural", type=int, default=48, help="procedural instances per category")
+    ap.add_argument("--exclude", nargs="+", default=[], metavar="NAME",
+                    help="real instances to leave out (e.g. those of configs/synth_cpu_masks.yaml's "
+                    "exclude_models, the held-out instances of the real-shape test)")  # fmt: skip
     args = ap.parse_args()
     real = Path(args.real)
     if not real.is_file():
         print(f"{real} not found: procedural instances only")
-    priors = build(real if real.is_file() else None, args.procedural)
+    priors = build(real if real.is_file() else None, args.procedural, exclude=frozenset(args.exclude))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, **priors)

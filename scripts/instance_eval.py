@@ -53,6 +53,9 @@ def main() -> None:
     ap.add_argument("--no-ar", action="store_true", help="skip the BOP19 AR (no VSD rendering)")
     ap.add_argument("--no-icp", action="store_true", help="skip the ICP baseline (no Open3D)")
     ap.add_argument("--unseen-only", action="store_true", help="with --unseen: that table only")
+    ap.add_argument(
+        "--fit-gate", action="store_true", help="add the FPS model with the fit gate (catre.Refiner.fit_gate)"
+    )
     args = ap.parse_args()
     out = Path(args.out)
     root = out / "bop_synth"
@@ -65,24 +68,39 @@ def main() -> None:
     perturb_bop(split, models, init, "posecnn", seed=0, progress=False, overwrite=True)
     fps = load_checkpoint(args.fps)[0] if args.fps else load_pretrained("catre_instance")
     box = load_checkpoint(args.box)[0] if args.box else None
-    runs: list[tuple[str, str, object, str, str]] = [("init (PoseCNN-like)", "none", fps, "instance", "")]
+    runs: list[tuple[str, str, object, str, str, dict]] = [
+        ("init (PoseCNN-like)", "none", fps, "instance", "", {})
+    ]
     for masks in args.masks:
         tag = {"mask_det": "detector-like masks", "mask_visib": "exact masks"}.get(masks, masks)
         if not args.no_icp:
-            runs.append((f"ICP point-to-plane (CAD model), {tag}", "icp", fps, "instance", masks))
+            runs.append(
+                (
+                    f"ICP point-to-plane (CAD model), {tag}",
+                    "icp",
+                    fps,
+                    "instance",
+                    masks,
+                    {"icp_method": "plane"},
+                )
+            )
         if box is not None:
-            runs.append((f"CATRE box prior (8 corners), {tag}", "catre", box, "box", masks))
-        runs.append((f"CATRE FPS prior (128 points), {tag}", "catre", fps, "instance", masks))
+            runs.append((f"CATRE box prior (8 corners), {tag}", "catre", box, "box", masks, {}))
+        runs.append(
+            (f"CATRE FPS prior (128 points), {tag}", "catre", fps, "instance", masks, {"fit_gate": False})
+        )
+        if args.fit_gate:
+            runs.append((f"CATRE FPS prior (128 points), fit gate, {tag}", "catre", fps, "instance", masks,
+                         {"fit_gate": True}))  # fmt: skip
     if args.unseen_only:
         if not args.unseen:
             raise SystemExit("--unseen-only needs --unseen CYL_PT BOX_PT")
         runs = runs[:1]
     results: dict[str, dict] = {}
-    for name, method, model, prior, masks in runs:
+    for name, method, model, prior, masks, kw in runs:
         res = out / "".join(c if c.isalnum() else "_" for c in name)
         csv = init
         if method != "none":
-            kw = {"icp_method": "plane"} if method == "icp" else {}
             ref = make_refiner(method, model, **kw)  # type: ignore[arg-type]
             t0 = time.perf_counter()
             rep = refine_bop(split, models, init, res, ref, prior=prior, masks=masks,  # type: ignore[arg-type]
@@ -130,7 +148,7 @@ def main() -> None:
             ids = sorted(k for k, c in cats.items() if c in GROUPS[test_group])
             model = load_checkpoint(ckpt)[0]
             res = out / f"unseen_{train_group}_to_{test_group}"
-            refine_bop(split, models, init, res, make_refiner("catre", model), prior="box",
+            refine_bop(split, models, init, res, make_refiner("catre", model, fit_gate=False), prior="box",
                        masks=args.masks[0], progress=False, overwrite=True)  # fmt: skip
             a0 = evaluate_add(init, split, models, progress=False)
             a1 = evaluate_add(res / "results.csv", split, models, progress=False)

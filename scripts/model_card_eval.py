@@ -9,7 +9,8 @@ real-instance models), initial poses from the SPD error profile (poses, sizes an
 masks), then "no refinement", Open3D ICP (point-to-point, and with a uniform scale) and CATRE with
 the shipped (or given) weights, all through :func:`catre.pipeline.refine_dataset` on identical
 inputs (the same masks, the same sampled points, the same seeds), then the NOCS protocol on every
-result set and on every CATRE iteration, and CATRE once more with the support plane removed
+result set and on every CATRE iteration (also with the fit gate, ``--fit-gate``), and CATRE once
+more with the support plane removed
 (``--remove-plane``). Writes OUT/model_card.md and OUT/model_card.json.
 """
 
@@ -74,21 +75,28 @@ def main() -> None:
             refine_dataset(data, init, path, make_refiner(method, model, **opts), overwrite=True)  # type: ignore[arg-type]
             timings[f"{name}_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    rep = refine_dataset(data, init, out / "catre", make_refiner("catre", model), overwrite=True)
+    plain = make_refiner("catre", model, fit_gate=False)
+    rep = refine_dataset(data, init, out / "catre", plain, overwrite=True)
     timings["catre_s"] = time.perf_counter() - tic
     timings["catre_objects_per_s"] = rep.objects_per_s
     # the support-plane ablation (catre refine --remove-plane)
-    plane = make_refiner("catre", model, remove_plane=True)
+    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False)
     refine_dataset(data, init, out / "catre_plane", plane, overwrite=True)
+    # the fit gate (catre refine --fit-gate)
+    gate = make_refiner("catre", model, fit_gate=True)
+    refine_dataset(data, init, out / "catre_gate", gate, overwrite=True)
 
     table: dict[str, dict] = {}
     for name, (_, _, path) in rows.items():
         table[name] = evaluate_nocs(read_raw_results(path)).summary()
     for k, r in enumerate(evaluate_iterations(read_raw_results(out / "catre"))):
         if k:
-            table[f"CATRE iteration {k}"] = r.summary()
+            table[f"CATRE, no gate, iteration {k}"] = r.summary()
+    for k, r in enumerate(evaluate_iterations(read_raw_results(out / "catre_gate"))):
+        if k:
+            table[f"CATRE + fit gate, iteration {k}"] = r.summary()
     plane_rep = evaluate_nocs(read_raw_results(out / "catre_plane"))
-    table["CATRE, plane removed (4 iterations)"] = plane_rep.summary()
+    table["CATRE, no gate, plane removed (4 iterations)"] = plane_rep.summary()
     lines = ["| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]
     for name, summ in table.items():
         lines.append(f"| {name} | " + " | ".join(f"{summ[k]:.1f}" for k in KEYS) + " |")

@@ -2,6 +2,7 @@
 """The real-shape test of MODEL_CARD.md: held-out REAL275 instances, detector-like masks.
 
     python scripts/real_shape_eval.py [--out runs/real_shapes] [--scenes 100] [--ckpt PT]
+        [--priors FILE] [--sets TAG ...] [--methods SHORT ...]
 
 The six REAL275 training instances that ``configs/synth_cpu_masks.yaml`` leaves out of training
 (one per category, read from that config) are placed on tables by the scene generator (every
@@ -12,7 +13,8 @@ object one of them), rendered with the depth-sensor model, and given SPD-profile
   pixels, holes, some truncation);
 - the leakage sweep: exact masks plus 0, 5, 10 and 20 % background (support-plane) pixels.
 
-On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE run
+On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE (also
+with the fit gate, the re-crop and the plane removal) run
 through :func:`catre.pipeline.refine_dataset` on identical inputs (same masks, same sampled
 points, same seeds). Reported: the NOCS protocol for every method and every CATRE iteration,
 5°2cm / IoU75 / 2cm per class, and the relative size error per class before and after. Writes
@@ -33,6 +35,7 @@ from catre.data.io import load_pickle
 from catre.data.masks import mask_profile
 from catre.data.nocs import read_frame
 from catre.data.perturb import perturb_dataset
+from catre.data.priors import load_mean_shapes
 from catre.data.results import read_raw_results
 from catre.data.shapes import load_point_models, point_model_to_shape
 from catre.data.synth import SynthConfig, generate_dataset
@@ -101,7 +104,20 @@ def main() -> None:
     ap.add_argument("--nocs", default="../shared/data/nocs", help="folder with real_train_spd.pkl")
     ap.add_argument("--ckpt", help="a catre checkpoint (default: the shipped weights)")
     ap.add_argument("--no-icp", action="store_true")
+    ap.add_argument(
+        "--priors",
+        help="category priors instead of the bundled ones (catre refine --priors), e.g. "
+        "scripts/build_priors.py --exclude <the held-out instances>",
+    )
+    ap.add_argument("--sets", nargs="+", metavar="TAG", help="only these mask sets (maskrcnn, leak_0, ...)")
+    ap.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="SHORT",
+        help="only these methods (none, icp, icp_scale, icp_plane, catre, catre_gate, ...)",
+    )
     args = ap.parse_args()
+    priors = load_mean_shapes(args.priors) if args.priors else None
     out = Path(args.out)
     model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
     held_out = set(load_config("synth_cpu_masks").data.train.synth.exclude_models)
@@ -131,16 +147,22 @@ def main() -> None:
         methods["ICP point-to-point, plane removed"] = (
             "icp", {"icp_method": "point", "remove_plane": True}, "icp_plane"
         )  # fmt: skip
-    methods["CATRE"] = ("catre", {}, "catre")
-    methods["CATRE, re-crop each iteration"] = ("catre", {"recrop": True}, "catre_recrop")
-    methods["CATRE, plane removed"] = ("catre", {"remove_plane": True}, "catre_plane")
+    methods["CATRE"] = ("catre", {"fit_gate": False}, "catre")
+    methods["CATRE, fit gate"] = ("catre", {"fit_gate": True}, "catre_gate")
+    methods["CATRE, re-crop each iteration"] = ("catre", {"recrop": True, "fit_gate": False}, "catre_recrop")
+    methods["CATRE, plane removed"] = ("catre", {"remove_plane": True, "fit_gate": False}, "catre_plane")
     methods["CATRE, plane removed + re-crop"] = (
         "catre",
-        {"remove_plane": True, "recrop": True},
+        {"remove_plane": True, "recrop": True, "fit_gate": False},
         "catre_both",
     )
 
-    report: dict = {"held_out": sorted(held_out), "scenes": args.scenes, "sets": {}}
+    if args.methods:
+        methods = {k: v for k, v in methods.items() if v[2] in args.methods}
+    if args.sets:
+        mask_sets = {k: v for k, v in mask_sets.items() if k.replace(" ", "_").replace("%", "") in args.sets}
+    report: dict = {"held_out": sorted(held_out), "scenes": args.scenes, "sets": {},
+                    "priors": args.priors or "bundled"}  # fmt: skip
     md: list[str] = []
     for set_name, noise in mask_sets.items():
         tag = set_name.replace(" ", "_").replace("%", "")
@@ -149,20 +171,22 @@ def main() -> None:
         table: dict[str, dict] = {}
         per_class: dict[str, dict] = {}
         sizes: dict[str, dict[str, list[float]]] = {"init": size_errors(data, init)}
+        fit_sep: dict[str, float] = {}
         for name, (method, opts, short) in methods.items():
             path = out / f"{tag}_{short}"
             tic = time.perf_counter()
-            refiner = make_refiner(method, model, **opts)  # type: ignore[arg-type]
+            refiner = make_refiner(method, model, priors=priors, **opts)  # type: ignore[arg-type]
             refine_dataset(data, init, path, refiner, progress=False, overwrite=True)
             timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
             raw = read_raw_results(path)
-            if name == "CATRE":
+            if name in ("CATRE", "CATRE, fit gate"):
                 for k, rep in enumerate(evaluate_iterations(raw)):
                     if k:
-                        table[f"CATRE iteration {k}"] = rep.summary()
+                        table[f"{name} iteration {k}"] = rep.summary()  # "CATRE": no gate
                 final = evaluate_nocs(raw)
-                sizes["CATRE"] = size_errors(data, path)
-                fit_sep = fit_separation(data, path)
+                sizes[name] = size_errors(data, path)
+                if name == "CATRE":
+                    fit_sep = fit_separation(data, path)
             else:
                 final = evaluate_nocs(raw)
                 table[name] = final.summary()

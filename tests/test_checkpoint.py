@@ -161,8 +161,8 @@ def test_convert_official_cli(tmp_path, reference, capsys):
     assert cli_main(["convert-official", str(src), str(dst)]) == 0
     assert "4,297,175 parameters" in capsys.readouterr().out
     pts, prior, R, t, s = _scene(B=1)
-    a = catre.Refiner.from_official(src).refine(pts, prior, R, t, s)
-    b = catre.Refiner.from_checkpoint(dst).refine(pts, prior, R, t, s)
+    a = catre.Refiner.from_official(src).refine(pts, prior, R, t, s)  # as the reference: no gate
+    b = catre.Refiner.from_checkpoint(dst, fit_gate=False).refine(pts, prior, R, t, s)
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.t, b.t)
 

@@ -104,3 +104,35 @@ def test_recrop_and_plane_removal_switches(scene) -> None:
     ref.recrop = True  # the attribute is the default of the call
     again = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
     np.testing.assert_array_equal(again.t, recrop.t)
+
+
+def test_given_category_priors_replace_the_bundled_ones(scene, tmp_path) -> None:
+    from catre.data.priors import load_mean_shapes
+    from catre.pipeline import make_refiner
+
+    frame, K = scene
+    lab = frame.label
+    ids = [int(i) for i in lab["instance_ids"]]
+    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
+    R = np.asarray(lab["rotations"], np.float64)
+    t = np.asarray(lab["translations"], np.float64) + 0.01
+    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    masks = np.stack([frame.mask == i for i in ids])
+    model = catre.Refiner.from_pretrained().model
+    base = make_refiner("catre", model).refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
+    # the bundled priors given as a file: the same poses, bit for bit
+    path = tmp_path / "same.npz"
+    np.savez(path, **{c: bundled_prior(c) for c in catre.CATEGORIES})
+    same = make_refiner("catre", model, priors=load_mean_shapes(path))
+    np.testing.assert_array_equal(same.refine_frame(frame.depth_mm, K, masks, cats, R, t, s).R, base.R)
+    # other priors: other poses, and every method sees them (ICP included)
+    boxes = {c: np.asarray(np.random.default_rng(0).uniform(-0.5, 0.5, (500, 3)), np.float32)
+             for c in catre.CATEGORIES}  # fmt: skip
+    other = make_refiner("catre", model, priors=boxes).refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
+    assert not np.allclose(other.R, base.R)  # (the TS-Head reads the observation only: t is the same)
+    icp = make_refiner("icp", model, priors=boxes)
+    assert icp.priors is not None and icp.refine_frame(frame.depth_mm, K, masks, cats, R, t, s).ok.all()
+    with pytest.raises(ValueError, match=r"priors: no prior for \['.*'\]"):
+        make_refiner("catre", model, priors={"teapot": boxes["mug"]}).refine_frame(
+            frame.depth_mm, K, masks, cats, R, t, s
+        )

@@ -105,6 +105,26 @@ def test_load_mean_shapes_malformed_files(tmp_path):
         load_mean_shapes(_dump(tmp_path / "flat.pkl", {"can": np.zeros((10, 3))}))
 
 
+def test_load_npz_mean_shapes_and_its_errors(tmp_path):
+    raw = _raw_shapes(3)
+    good = tmp_path / "priors.npz"
+    np.savez(good, **{c: raw[i] for i, c in enumerate(CATEGORIES[:2])})
+    shapes = load_mean_shapes(good)
+    assert list(shapes) == list(CATEGORIES[:2])
+    np.testing.assert_allclose(shapes["bowl"], normalize_prior(raw[1]), atol=1e-6)
+    with pytest.raises(ValueError, match=r"teapot\.npz: unknown categories.*'teapot'"):
+        np.savez(tmp_path / "teapot.npz", teapot=raw[0])
+        load_mean_shapes(tmp_path / "teapot.npz")
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip archive")
+    with pytest.raises(ValueError, match=r"garbage\.npz"):
+        load_mean_shapes(garbage)
+    objects = tmp_path / "objects.npz"  # object arrays need pickles: refused, not run
+    np.savez(objects, mug=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(ValueError, match=r"objects\.npz"):
+        load_mean_shapes(objects)
+
+
 # --------------------------------------------------------------------------- normalisation
 
 

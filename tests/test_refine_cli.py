@@ -372,3 +372,25 @@ def test_run_summary_lists_20_broken_inputs_and_counts_the_rest(capsys) -> None:
     assert out.count(": zero depth") == 20 and "... and 5 more" in out
     assert "3 frame(s) of data/test have no init and were not written" in out
     assert "15.0 objects/s" in out and "2.50 frames/s" in out
+
+
+def test_refine_cli_priors_file_and_fit_gate(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, shared_nocs: Path
+) -> None:
+    """``--priors`` takes the reference's own mean shapes (the released weights' prior) and
+    ``--fit-gate`` is recorded; a bad priors file is refused by name."""
+    data, init_dir, _ = dataset
+    spd = shared_nocs / "cr_normed_mean_model_points_spd.pkl"
+    out = tmp_path / "spd"
+    args = ["refine", "--data", str(data), "--init", str(init_dir), *SMALL]
+    assert main([*args, "--out", str(out), "--priors", str(spd), "--fit-gate"]) == 0
+    for d in _raw(out).values():
+        assert d["refine_info"]["fit_gate"] is True and d["refine_info"]["priors"] != "bundled"
+    plain = tmp_path / "plain"
+    assert main([*args, "--out", str(plain)]) == 0
+    a, b = _raw(out), _raw(plain)
+    assert all(v["refine_info"]["priors"] == "bundled" for v in b.values())
+    assert any(not np.allclose(a[k]["pred_RTs"][:, :3, :3], b[k]["pred_RTs"][:, :3, :3]) for k in a)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"no archive")
+    assert main([*args, "--out", str(tmp_path / "x"), "--priors", str(bad)]) == 1

@@ -2,7 +2,8 @@
 
 catre's fp32 and bf16 paths are timed through :class:`catre.Refiner` itself
 (:meth:`~catre.Refiner.iterate`, the network iterations behind :meth:`~catre.Refiner.refine`), so
-its precision, chunking and ``compile`` choices are the ones measured. Every configuration is
+its precision, chunking and ``compile`` choices are the ones measured (not the fit gate's scoring,
+which runs after the iterations, in numpy). Every configuration is
 timed in a fresh ``spawn`` subprocess, so its peak resident memory is its own; timings are the
 median of repeated runs after warm-up. The plain reference network (fp32, Conv1d k=1, same
 weights) is measured in the same run so ratios compare like with like.
@@ -123,9 +124,10 @@ def _reference(cfg: CatreConfig, state_file: str, device: torch.device) -> torch
 def _refiner(job: dict[str, Any], cfg: CatreConfig, device: torch.device) -> Refiner:
     net = CATRE(cfg)
     net.load_state_dict(torch.load(job["state_file"], map_location="cpu", weights_only=True))
-    # The refiner makes the bf16 copy, picks the chunk size and compiles, as for any user.
+    # The refiner makes the bf16 copy, picks the chunk size and compiles, as for any user. The
+    # network iterations are timed; the fit gate's scoring (numpy, after them) is not.
     return Refiner(net, device=device, precision=job["path"], chunk_size=job.get("chunk"),
-                   compile=bool(job.get("compile")))  # fmt: skip
+                   compile=bool(job.get("compile")), fit_gate=False)  # fmt: skip
 
 
 def _inference_worker(job: dict[str, Any]) -> dict[str, Any]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 import copy
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -149,6 +149,12 @@ class FrameRefiner(abc.ABC):
     #: observation switches (the robustness ablations); :meth:`refine_frame` can override them
     recrop: bool = False
     remove_plane: bool = False
+    #: CATRE's fit gate (:attr:`Refiner.fit_gate`); the baselines have no iterations to gate
+    fit_gate: bool = False
+    #: category -> prior points (box side 1) used instead of the bundled priors when
+    #: :meth:`refine_frame` gets category names (e.g. :func:`catre.data.priors.load_mean_shapes`
+    #: of SPD's mean shapes); None: the bundled ones
+    priors: Mapping[str, np.ndarray] | None = None
     n_obs: int
     n_prior: int | None
     iters: int
@@ -333,7 +339,10 @@ class FrameRefiner(abc.ABC):
             ok[b] = False
             errors[b] = f"only {int(obs.n_valid[b])} observed point(s); at least {min_points} are needed"
             reasons[b] = FailReason.TOO_FEW_POINTS
-        pri = models if self.instance else self._prepare_prior(prior if prior is not None else cats, B)
+        if self.instance:
+            pri = models
+        else:
+            pri = self._prepare_prior(prior if prior is not None else self._named_priors(cats), B)
 
         hist_R = np.broadcast_to(R0.astype(np.float32), (iters, B, 3, 3)).copy()
         hist_t = np.broadcast_to(t0.astype(np.float32), (iters, B, 3)).copy()
@@ -393,6 +402,19 @@ class FrameRefiner(abc.ABC):
         Rf, tf, sf = history[-1]
         return RefineResult(Rf, tf, sf, history, out.fit)  # the last call's fit: on these points
 
+    def _named_priors(self, cats: list[str]) -> list[str] | np.ndarray:
+        """The priors of category names: the names themselves (bundled priors), or with
+        :attr:`priors` set, ``(B, n, 3)`` from it (n = :attr:`n_prior`, or 1024 as bundled)."""
+        if self.priors is None:
+            return cats
+        missing = sorted({c for c in cats if c not in self.priors})
+        if missing:
+            raise ValueError(f"priors: no prior for {missing} (it has {sorted(self.priors)})")
+        n = self.n_prior or 1024
+        cache = {c: resolve_prior(np.asarray(self.priors[c]), n, seed=self.seed)[0]
+                 for c in dict.fromkeys(cats)}  # fmt: skip
+        return np.stack([cache[c] for c in cats])
+
     def _prepare_prior(self, prior: Any, B: int) -> np.ndarray:
         if isinstance(prior, torch.Tensor):
             prior = prior.detach().cpu().numpy()
@@ -442,7 +464,20 @@ class Refiner(FrameRefiner):
         compile: compile the network with ``torch.compile`` (first call per batch shape is
             slow). On a GPU this uses inductor's ``"reduce-overhead"`` mode, which replays each
             batch shape as a CUDA graph (no per-kernel launch cost at batch 1).
+        fit_gate: keep an iteration's estimate only when it explains the observation better
+            (:attr:`fit_gate`; on by default, ``False`` returns the last iteration as the reference
+            implementation does).
     """
+
+    #: The fit gate: iteration 1's estimate is always taken; each later iteration's estimate
+    #: replaces the kept one only when its fit score (:func:`catre.geometry.fit.fit_score`) is
+    #: higher, so the returned pose never fits worse than an earlier one and ``history[k]`` is the
+    #: pose kept after iteration ``k + 1``. The network keeps iterating from its own estimates
+    #: either way. Why: the trained networks do not stop at the truth (started there, every
+    #: iteration walks further away) and leaked background pulls the translation a little further
+    #: each time (MODEL_CARD.md, "Iterations"). Not applied with :attr:`recrop` (each iteration
+    #: then sees another cloud, so the fits do not compare).
+    fit_gate: bool = True
 
     def __init__(
         self,
@@ -453,6 +488,7 @@ class Refiner(FrameRefiner):
         chunk_size: int | None = None,
         seed: int = 0,
         compile: bool = False,
+        fit_gate: bool = True,
     ) -> None:
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -471,6 +507,7 @@ class Refiner(FrameRefiner):
         # Objects are independent: small chunks keep activations in cache (see CATRE.iterate).
         self.chunk_size = chunk_size or auto_chunk(self.model.config)
         self.seed = seed
+        self.fit_gate = bool(fit_gate)
         if compile:
             # One iteration's network is compiled (inductor); the loop and pose maths stay eager.
             # Measured no faster than eager on the 2-core CPU here; meant for GPUs.
@@ -482,7 +519,10 @@ class Refiner(FrameRefiner):
     # -- constructors ---------------------------------------------------------------------------
     @classmethod
     def from_official(cls, path: str | os.PathLike, **kwargs: Any) -> Refiner:
-        """Load the released CATRE checkpoint (state dict under ``"model"`` or bare)."""
+        """Load the released CATRE checkpoint (state dict under ``"model"`` or bare). Unless
+        ``fit_gate=True`` is passed, it runs as the reference does (the last iteration is
+        returned), so that the paper's numbers can be reproduced."""
+        kwargs.setdefault("fit_gate", False)
         return cls(load_official(path), **kwargs)
 
     @classmethod
@@ -556,13 +596,14 @@ class Refiner(FrameRefiner):
         pri = self._prepare_prior(prior, B)
 
         hist_R, hist_t, hist_s = self._run(obs, pri, R0, t0, s0, iters)
+        fits = self._fits(lambda k: fit_score(obs, pri, hist_R[k], hist_t[k], hist_s[k]), iters)
+        hist_R, hist_t, hist_s, fit = self._gate(fits, hist_R, hist_t, hist_s)
 
         if single:
             history = [(hist_R[k, 0], hist_t[k, 0], hist_s[k, 0]) for k in range(iters)]
         else:
             history = [(hist_R[k], hist_t[k], hist_s[k]) for k in range(iters)]
         R_out, t_out, s_out = history[-1]
-        fit = fit_score(obs, pri, hist_R[-1], hist_t[-1], hist_s[-1])
         return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit)
 
     def _refine_instance(self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike,
@@ -572,21 +613,40 @@ class Refiner(FrameRefiner):
         cfg = self.config
         pri = np.stack([instance_prior(m - c, cfg.instance_prior, cfg.n_prior, seed=self.seed)
                         for m, c in zip(models, centre, strict=True)])  # fmt: skip
-        hist_R, hist_t, _ = self._run(obs, pri, R0, t_box, size, iters)
+        hist_R, hist_t, hist_s = self._run(obs, pri, R0, t_box, size, iters)
+        # fit on the model's surface (box-corner priors have no surface), normalised by the box as
+        # every prior of fit_score (its tolerance scales with the size); t_box poses that box
+        surf = np.stack([instance_prior(m - c, "fps", min(256, len(m)), seed=self.seed)
+                         for m, c in zip(models, centre, strict=True)]) / size[:, None]  # fmt: skip
+        fits = self._fits(lambda k: fit_score(obs, surf, hist_R[k], hist_t[k], size), iters)
+        hist_R, hist_t, _, fit = self._gate(fits, hist_R, hist_t, hist_s)
         hist_t -= np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
         s_out = size.astype(np.float32)
         if single:
             history = [(hist_R[k, 0], hist_t[k, 0], s_out[0]) for k in range(iters)]
         else:
             history = [(hist_R[k], hist_t[k], s_out) for k in range(iters)]
-        # fit on the model's surface (box-corner priors have no surface): points in metres, s = 1
-        surf = np.stack([instance_prior(m - c, "fps", min(256, len(m)), seed=self.seed)
-                         for m, c in zip(models, centre, strict=True)])  # fmt: skip
-        t_fit = hist_t[-1] + np.einsum("bij,bj->bi", hist_R[-1], centre)
-        # normalised by the box, as every prior of fit_score: its tolerance scales with the size
-        fit = fit_score(obs, surf / size[:, None], hist_R[-1], t_fit, size)
         R_out, t_out, s_res = history[-1]
         return RefineResult(R_out, t_out, s_res, history, fit[0] if single else fit)
+
+    def _fits(self, score: Any, iters: int) -> np.ndarray:
+        """``(iters, B)`` fit scores: every iteration's with the fit gate, else the last one's only."""
+        return np.stack([score(k) for k in (range(iters) if self.fit_gate else [iters - 1])])
+
+    def _gate(self, fits: np.ndarray, *hist: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The per-iteration estimates kept by the fit gate (:attr:`fit_gate`) and the kept
+        estimates' fit ``(B,)``: ``fits (K, B)`` (K = 1 without the gate) and arrays
+        ``(iters, B, ...)`` -> the same arrays, then the fit. Ties keep the earlier estimate; a
+        NaN fit (no points, a non-finite pose) never replaces a kept one."""
+        B = fits.shape[1]
+        if len(fits) == 1:
+            return (*hist, fits[0])
+        cols = np.arange(B)
+        score = np.where(np.isfinite(fits), fits, -np.inf)
+        keep = np.zeros(fits.shape, dtype=np.int64)
+        for k in range(1, len(fits)):
+            keep[k] = np.where(score[k] > score[keep[k - 1], cols], k, keep[k - 1])
+        return (*(h[keep, cols] for h in hist), fits[keep[-1], cols])
 
     def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
              iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip

@@ -83,6 +83,46 @@ def add_observation_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_priors_arg(p: argparse.ArgumentParser) -> None:
+    """``--priors FILE``: category priors instead of the bundled ones (every method alike)."""
+    p.add_argument(
+        "--priors",
+        metavar="FILE",
+        help="category mean shapes instead of the bundled priors: SPD's mean_points_emb.npy, an .npz "
+        "of one (M, 3) array per category (scripts/build_priors.py), or a pickled dict such as the "
+        "reference's cr_normed_mean_model_points_spd.pkl (catre.data.priors.load_mean_shapes)",
+    )
+
+
+def load_priors_arg(args: argparse.Namespace) -> dict[str, object] | None:
+    """The mapping of ``--priors`` (None when not given)."""
+    if getattr(args, "priors", None) is None:
+        return None
+    from catre.data.priors import load_mean_shapes
+
+    return load_mean_shapes(args.priors)
+
+
+def add_fit_gate_arg(p: argparse.ArgumentParser) -> None:
+    """``--fit-gate`` / ``--no-fit-gate``: :attr:`catre.Refiner.fit_gate` (CATRE only)."""
+    p.add_argument(
+        "--fit-gate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="keep an iteration's estimate only when its fit score beats the kept one's "
+        "(catre.Refiner.fit_gate; default on for CATRE, off with --official; --no-fit-gate: the last "
+        "iteration, as the reference implementation)",
+    )
+
+
+def fit_gate_of(args: argparse.Namespace) -> bool:
+    """``--fit-gate`` resolved: on unless ``--no-fit-gate``, or ``--official`` without
+    ``--fit-gate`` (the released weights run as the reference does, to reproduce its numbers)."""
+    if args.fit_gate is not None:
+        return bool(args.fit_gate)
+    return not getattr(args, "official", None)
+
+
 def icp_options(args: argparse.Namespace) -> dict[str, object]:
     """:func:`catre.pipeline.make_refiner`'s ICP keyword arguments from :func:`add_icp_args`."""
     return {

@@ -10,7 +10,16 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_icp_args, add_model_args, add_observation_args, print_refine_report
+from .common import (
+    add_fit_gate_arg,
+    add_icp_args,
+    add_model_args,
+    add_observation_args,
+    add_priors_arg,
+    fit_gate_of,
+    load_priors_arg,
+    print_refine_report,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -73,6 +82,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="category of an obj_id (bottle, bowl, camera, can, laptop, mug); needed by --prior category",
     )
     add_observation_args(p)
+    add_fit_gate_arg(p)
+    add_priors_arg(p)
     add_icp_args(p)
     add_model_args(p)
     p.set_defaults(func=run)
@@ -95,9 +106,21 @@ def run(args: argparse.Namespace) -> int:
     named = any(getattr(args, k, None) for k in ("ckpt", "official", "random_weights", "pretrained"))
     if args.format == "bop" and not named and args.method != "none" and args.prior != "category":
         # the instance-level model (for ICP it only sets N_o and the instance level)
-        args.pretrained = "catre_instance_box" if args.prior == "box" else "catre_instance"
+        if args.prior == "box" and args.method == "catre":
+            raise ValueError(
+                "--prior box: no box-prior model is shipped (the weights budget holds two); train "
+                "one with `catre train synth_cpu_instance_box` and pass it with --ckpt"
+            )
+        args.pretrained = "catre_instance"
     model = load_model(args)
     switches = {"recrop": args.recrop, "remove_plane": args.remove_plane, **icp_options(args)}
+    if args.method == "catre":
+        switches["fit_gate"] = fit_gate_of(args)
+    elif args.fit_gate:
+        raise ValueError(f"--fit-gate: gates CATRE's iterations; --method {args.method} has none")
+    if args.priors is not None and args.format == "bop" and args.prior != "category":
+        raise ValueError("--priors: category priors; with --format bop only for --prior category")
+    switches["priors"] = load_priors_arg(args)
     refiner = make_refiner(
         args.method, model, device=args.device, precision=args.precision, seed=args.seed, **switches
     )

@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_model_args, add_observation_args
+from .common import (
+    add_fit_gate_arg,
+    add_model_args,
+    add_observation_args,
+    add_priors_arg,
+    fit_gate_of,
+    load_priors_arg,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +57,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(p)
     add_observation_args(p)
+    add_fit_gate_arg(p)
+    add_priors_arg(p)
     p.set_defaults(func=run)
 
 
@@ -62,8 +71,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
-    ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed)
+    ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed,
+                        fit_gate=fit_gate_of(args))  # fmt: skip
     ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
+    ref.priors = load_priors_arg(args)
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
                           progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip

@@ -95,13 +95,15 @@ def _load_one(arr: object, where: str) -> np.ndarray:
 def load_mean_shapes(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Load category mean shapes, normalised with :func:`normalize_prior` (side 1).
 
-    Two formats (chosen by suffix):
+    Three formats (chosen by suffix):
       * ``.npy``: SPD's ``mean_points_emb.npy``, ``(6, M, 3)`` in NOCS class-id order
         (bottle, bowl, camera, can, laptop, mug), not normalised.
+      * ``.npz``: one ``(M, 3)`` array per category name, as catre's bundled
+        ``assets/priors/priors.npz`` (``scripts/build_priors.py`` writes more); no pickles.
       * anything else: a pickle of a dict ``category -> (M, 3)`` such as the reference's
         ``cr_normed_mean_model_points_spd.pkl`` (already normalised; normalising it again is a
-        no-op up to float precision). A subset of the categories is allowed. Pickles can run
-        code: load only files you trust.
+        no-op up to float precision). A subset of the categories is allowed. Read with
+        :func:`catre.data.io.load_pickle` (a restricted unpickler: arrays and plain data only).
 
     Returns:
         dict category -> (M, 3) float32, in ``CATEGORIES`` order.
@@ -121,8 +123,14 @@ def load_mean_shapes(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         if arr.ndim != 3 or arr.shape[0] != len(cats) or arr.shape[2] != 3 or arr.shape[1] == 0:
             raise ValueError(f"{p}: expected SPD mean shapes of shape ({len(cats)}, M, 3), got {arr.shape}")
         return {c: _load_one(arr[i], f"{p} [{c}]") for i, c in enumerate(cats)}
-
-    data = load_pickle(p)  # Python-2 (SPD era) pickles are retried with latin1
+    if p.suffix == ".npz":
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"{p}: not a readable .npz archive of arrays: {exc}") from exc
+    else:
+        data = load_pickle(p)  # Python-2 (SPD era) pickles are retried with latin1
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected a dict category -> (M, 3) array, got {type(data).__name__}")
     if not data:

@@ -24,18 +24,19 @@ REGISTRY: dict[str, PretrainedEntry] = {
     "catre_synth_256": PretrainedEntry(
         name="catre_synth_256",
         filename="catre_synth_256.pt",
-        sha256="ac22a46e9205d99337bc114323078781790f64e7a85f437a741a1c88edb35093",
+        sha256="480b3d203d5a632d1591b6ed306a60cec648aea33905b6fe83e0b4410f90b0d9",
         description="catre_256 (N_o = N_p = 256) trained on catre's synthetic scenes on a 2-core "
-        "CPU: stage 4 fine-tuned 2000 steps with detector-like masks, "
-        "5-20 % size errors and the TS-Head size gain (configs/synth_cpu_size.yaml); fp16 storage",
+        "CPU: stage 4 fine-tuned 2000 steps with detector-like masks, 5-20 % size errors and the "
+        "TS-Head size gain (configs/synth_cpu_size.yaml), then 1443 steps with some inits at the "
+        "truth and L_pm x 3 (stage 8, MODEL_CARD.md); fp16 storage",
     ),
     "catre_instance": PretrainedEntry(
         name="catre_instance",
         filename="catre_instance_256.pt",
-        sha256="cc9b9b5c86642a713fc6c5256ccb5809d2780c07497d0b580bb18b83b1213a7a",
+        sha256="089a11f5d29bd2adc25830d01e706f2ea1e372dcd0c57c6968ae6e251c6f05f7",
         description="catre_instance_256 (instance level: N_o = 256, 128 FPS model points as the prior, "
-        "no size): the category-level release's encoder and Rot-Head fine-tuned 1800 steps on the "
-        "training objects' own models with detector-like masks and PoseCNN-like init errors "
+        "no size): the category-level release's encoder and Rot-Head fine-tuned 1800 + 1600 steps on "
+        "the training objects' own models with detector-like masks and PoseCNN-like init errors "
         "(configs/synth_cpu_instance.yaml); fp16 storage",
     ),
 }

@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -80,6 +80,8 @@ def make_refiner(
     icp_max_iter: int = 50,
     recrop: bool = False,
     remove_plane: bool = False,
+    fit_gate: bool | None = None,
+    priors: Mapping[str, np.ndarray] | None = None,
 ) -> FrameRefiner:
     """The refiner of a method name.
 
@@ -93,10 +95,21 @@ def make_refiner(
         recrop, remove_plane: the observation switches of
             :meth:`catre.refiner.FrameRefiner.refine_frame` (re-crop around each iteration's
             estimate; drop the support plane's points), for every method alike.
+        fit_gate: :attr:`catre.Refiner.fit_gate` (``"catre"`` only; default on for CATRE).
+        priors: category -> prior points instead of the bundled priors
+            (:attr:`catre.refiner.FrameRefiner.priors`; e.g. SPD's mean shapes through
+            :func:`catre.data.priors.load_mean_shapes`), for every method alike.
     """
+    if fit_gate and method != "catre":
+        raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
     ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
                 icp_max_iter)  # fmt: skip
     ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
+    ref.fit_gate = method == "catre" if fit_gate is None else bool(fit_gate)
+    if priors is not None:
+        if ref.instance:
+            raise ValueError("priors: category priors do not apply to an instance-level refiner")
+        ref.priors = dict(priors)
     return ref
 
 
@@ -433,6 +446,8 @@ def refine_dataset(
         "method": refiner.name,
         "recrop": refiner.recrop,
         "remove_plane": refiner.remove_plane,
+        "fit_gate": refiner.fit_gate,
+        "priors": "bundled" if refiner.priors is None else "given (FrameRefiner.priors)",
         "iters": iters,
         "n_obs": refiner.n_obs,
         "precision": rep.precision,

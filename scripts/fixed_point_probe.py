@@ -1,0 +1,84 @@
+#!/usr/bin/env python
+"""Does the refiner stop at the truth? Start every object AT its ground-truth pose and measure how
+far each iteration walks away (MODEL_CARD.md, "Iterations").
+
+    python scripts/fixed_point_probe.py [--data data/synth/val] [--frames 40] [--ckpt PT]
+        [--iters 4] [--fit-gate]
+
+A refiner that has converged should leave a correct pose where it is (up to its noise floor); one
+that keeps moving accumulates the walk in tracking, where each estimate is the next init, and
+loses accuracy with more iterations. Exact masks, the model's own N_o points, the dataset's
+ground-truth sizes. Prints, per category, the mean rotation error (degrees; symmetric classes
+about their axis) and translation error (cm) after each iteration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from catre.data.nocs import list_frames, read_frame
+from catre.eval.pose import rotation_error_deg, translation_error_cm
+from catre.geometry.symmetry import is_symmetric
+from catre.model import load_checkpoint, load_pretrained
+from catre.refiner import Refiner
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="data/synth/val", help="a NOCS-layout set with labels")
+    ap.add_argument("--frames", type=int, default=40, help="first N frames of the set")
+    ap.add_argument("--ckpt", help="a catre checkpoint (default: the shipped weights)")
+    ap.add_argument("--iters", type=int, default=4)
+    ap.add_argument("--fit-gate", action="store_true", help="with the fit gate (catre.Refiner.fit_gate)")
+    ap.add_argument("--json", help="also write the table here")
+    args = ap.parse_args()
+    model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
+    ref = Refiner(model, fit_gate=args.fit_gate)
+    rot: dict[str, list[list[float]]] = defaultdict(lambda: [[] for _ in range(args.iters)])
+    trans: dict[str, list[list[float]]] = defaultdict(lambda: [[] for _ in range(args.iters)])
+    frames = list_frames(args.data)[: args.frames]
+    if not frames:
+        raise SystemExit(f"{args.data}: no frames")
+    for fid in frames:
+        f = read_frame(args.data, fid)
+        if not f.objects or f.mask is None:
+            continue
+        masks = np.stack([f.mask == o.inst_id for o in f.objects])
+        R = np.stack([o.R for o in f.objects])
+        t = np.stack([o.t for o in f.objects])
+        s = np.stack([o.size for o in f.objects])
+        cats = [o.category for o in f.objects]
+        res = ref.refine_frame(f.depth, f.intrinsics, masks, cats, R, t, s, iters=args.iters)
+        for i, o in enumerate(f.objects):
+            if not res.ok[i]:
+                continue
+            sym = is_symmetric(o.category, o.handle_visible)
+            for k, (Rk, tk, _) in enumerate(res.history):
+                rot[o.category][k].append(rotation_error_deg(Rk[i], o.R, sym))
+                trans[o.category][k].append(translation_error_cm(tk[i], o.t))
+    table = {
+        c: {
+            "n": len(rot[c][0]),
+            "rot_deg": [float(np.mean(x)) for x in rot[c]],
+            "trans_cm": [float(np.mean(x)) for x in trans[c]],
+        }
+        for c in sorted(rot)
+    }
+    its = " ".join(f"it{k + 1}" for k in range(args.iters))
+    print(f"started at the ground truth ({len(frames)} frames of {args.data}); mean error after {its}")
+    print("| category | n | rotation (deg) | translation (cm) |\n|---|---|---|---|")
+    for c, row in table.items():
+        r = ", ".join(f"{v:.2f}" for v in row["rot_deg"])
+        t_ = ", ".join(f"{v:.2f}" for v in row["trans_cm"])
+        print(f"| {c} | {row['n']} | {r} | {t_} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(table, indent=1))
+
+
+if __name__ == "__main__":
+    main()

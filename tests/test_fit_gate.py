@@ -1,0 +1,119 @@
+"""The fit gate (``Refiner(fit_gate=True)``): a refinement that walks away from a good fit keeps
+the better estimate, the kept fits never decrease, and the switch reaches every entry point."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import catre
+from _refine_helpers import identity_model
+from catre.data.priors import bundled_prior
+from catre.geometry.fit import fit_score
+from catre.geometry.rotations import axis_angle_to_matrix
+from catre.pipeline import make_refiner
+
+
+def turning_model(deg: float, config: str = "catre_256") -> catre.CATRE:
+    """A network that turns every estimate by ``deg`` about the camera's y axis, whatever it sees
+    (a refiner that does not stop at the truth, exaggerated)."""
+    model = identity_model(config)
+    a = math.radians(deg)
+    with torch.no_grad():
+        model.rot_head.rot_head_x.neck[0].bias.copy_(torch.tensor([math.cos(a), 0.0, -math.sin(a)]))
+    return model
+
+
+def _object(category: str = "camera"):
+    """256 observed points (N_o of catre_256: used as given), the pose, and a 256-point prior."""
+    prior = bundled_prior(category)
+    R, t, s = np.eye(3), np.array([0.02, -0.01, 0.7]), np.array([0.12, 0.09, 0.1])
+    visible = prior[prior[:, 2] < 0.1][:256]  # the near half of the shape, as a depth camera sees it
+    obs = (visible * s) @ R.T + t + np.random.default_rng(0).normal(scale=0.001, size=visible.shape)
+    return obs, R, t, s, prior[::4]
+
+
+def _angle(R1: np.ndarray, R2: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(R1 @ R2.T) - 1) / 2, -1, 1)))
+
+
+def test_the_gate_keeps_the_estimate_that_fits_before_the_network_walks_away() -> None:
+    obs, R, t, s, prior = _object()
+    model = turning_model(8.0)
+    plain = catre.Refiner(model, fit_gate=False).refine(obs, prior, R, t, s, iters=4)
+    gated = catre.Refiner(model, fit_gate=True).refine(obs, prior, R, t, s, iters=4)
+    # without the gate each iteration turns 8° further: 32° off after 4
+    assert [round(_angle(h[0], R)) for h in plain.history] == [8, 16, 24, 32]
+    # with it, iteration 1 (8° off, the best fit) is kept to the end
+    assert all(round(_angle(h[0], R)) == 8 for h in gated.history)
+    np.testing.assert_allclose(gated.R, plain.history[0][0], atol=1e-6)
+    assert gated.fit > plain.fit
+    assert gated.fit == pytest.approx(fit_score(obs, prior, gated.R, gated.t, gated.s))
+
+
+def test_an_improving_refinement_passes_the_gate_unchanged() -> None:
+    obs, R, t, s, _ = _object()
+    start = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(24)) @ R
+    model = turning_model(-8.0)  # turns back towards the truth: every iteration fits better
+    plain = catre.Refiner(model, fit_gate=False).refine(obs, "camera", start, t, s, iters=3)
+    gated = catre.Refiner(model, fit_gate=True).refine(obs, "camera", start, t, s, iters=3)
+    for before, after in zip(plain.history, gated.history, strict=True):
+        np.testing.assert_array_equal(before[0], after[0])
+    assert _angle(gated.R, R) < 1.0
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    turn=st.floats(-15.0, 15.0),
+    start_deg=st.floats(0.0, 30.0),
+    iters=st.integers(1, 5),
+)
+def test_kept_fits_never_decrease(turn: float, start_deg: float, iters: int) -> None:
+    obs, R, t, s, prior = _object("mug")
+    start = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(start_deg)) @ R
+    out = catre.Refiner(turning_model(turn), fit_gate=True).refine(
+        np.stack([obs, obs]), prior, np.stack([start, R]), np.stack([t, t]), np.stack([s, s]), iters=iters
+    )
+    fits = np.array([fit_score(obs[None].repeat(2, 0), prior, *h) for h in out.history])  # (iters, 2)
+    assert len(out.history) == iters
+    assert np.all(np.diff(fits, axis=0) >= 0)
+    np.testing.assert_allclose(out.fit, fits[-1])
+
+
+def test_the_gate_at_the_instance_level() -> None:
+    obs, R, t, _, _ = _object()
+    model_points = (bundled_prior("camera") * np.array([0.12, 0.09, 0.1])).astype(np.float64)
+    net = turning_model(8.0, "catre_instance_256")
+    plain = catre.Refiner(net, fit_gate=False).refine(obs, model_points, R, t, iters=3)
+    gated = catre.Refiner(net, fit_gate=True).refine(obs, model_points, R, t, iters=3)
+    assert round(_angle(plain.R, R)) == 24
+    assert round(_angle(gated.R, R)) == 8 and gated.fit > plain.fit
+
+
+def test_the_switch_defaults_and_is_refused_where_it_cannot_act() -> None:
+    with pytest.raises(ValueError, match="fit_gate"):
+        make_refiner("icp", identity_model(), fit_gate=True)
+    ref = make_refiner("catre", identity_model(), fit_gate=True)
+    assert isinstance(ref, catre.Refiner) and ref.fit_gate
+    assert make_refiner("icp", identity_model()).fit_gate is False  # on by default for CATRE only
+    assert make_refiner("catre", identity_model()).fit_gate is True
+    assert make_refiner("catre", identity_model(), fit_gate=False).fit_gate is False
+
+
+def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys) -> None:
+    from catre.cli.main import build_parser, main
+
+    parser = build_parser()
+    refine = ["refine", "--data", "d", "--init", "i", "--out", "o"]
+    for cmd in (refine, ["track", "--data", "d", "--out", "o"], ["demo"]):
+        assert parser.parse_args([*cmd, "--fit-gate"]).fit_gate is True
+        assert parser.parse_args([*cmd, "--no-fit-gate"]).fit_gate is False
+        assert parser.parse_args(cmd).fit_gate is None  # default: on for CATRE
+    code = main(["refine", "--data", str(tmp_path), "--init", str(tmp_path), "--out", str(tmp_path / "o"),
+                 "--method", "icp", "--fit-gate"])  # fmt: skip
+    assert code == 1 and "--fit-gate" in capsys.readouterr().err
