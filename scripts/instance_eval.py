@@ -85,7 +85,20 @@ def main() -> None:
                 )
             )
         if box is not None:
-            runs.append((f"CATRE box prior (8 corners), {tag}", "catre", box, "box", masks, {}))
+            runs.append(
+                (f"CATRE box prior (8 corners), {tag}", "catre", box, "box", masks, {"fit_gate": False})
+            )
+            if args.fit_gate:
+                runs.append(
+                    (
+                        f"CATRE box prior (8 corners), fit gate, {tag}",
+                        "catre",
+                        box,
+                        "box",
+                        masks,
+                        {"fit_gate": True},
+                    )
+                )
         runs.append(
             (f"CATRE FPS prior (128 points), {tag}", "catre", fps, "instance", masks, {"fit_gate": False})
         )
