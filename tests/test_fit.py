@@ -33,6 +33,17 @@ def test_a_correct_pose_fits_better_than_a_20_degree_wrong_one() -> None:
         fit_score(obs, prior, R, t, s, tol=0.0)
 
 
+def _labels(frame):
+    """Instance ids, categories and ground-truth ``R (B, 3, 3)``, ``t (B, 3)``, ``s (B, 3)``."""
+    lab = frame.label
+    ids = [int(i) for i in lab["instance_ids"]]
+    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
+    R = np.asarray(lab["rotations"], np.float64)
+    t = np.asarray(lab["translations"], np.float64)
+    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    return ids, cats, R, t, s
+
+
 @pytest.fixture(scope="module")
 def scene():
     cfg = SynthConfig(min_objects=3, max_objects=3, distance_range=(0.7, 0.9))
@@ -41,12 +52,7 @@ def scene():
 
 def test_refine_frame_reports_fit_and_survives_leaking_masks(scene) -> None:
     frame, K = scene
-    lab = frame.label
-    ids = [int(i) for i in lab["instance_ids"]]
-    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
-    R = np.asarray(lab["rotations"], np.float64)
-    t = np.asarray(lab["translations"], np.float64)
-    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    ids, cats, R, t, s = _labels(frame)
     ref = catre.Refiner.from_pretrained()
     leak = MaskNoise(leak=(0.2, 0.2), morph_px=(3, 3))
     masks = np.stack(
@@ -82,12 +88,8 @@ def test_support_plane_is_the_table(scene) -> None:
 
 def test_recrop_and_plane_removal_switches(scene) -> None:
     frame, K = scene
-    lab = frame.label
-    ids = [int(i) for i in lab["instance_ids"]]
-    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
-    R = np.asarray(lab["rotations"], np.float64)
-    t = np.asarray(lab["translations"], np.float64) + 0.01
-    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    ids, cats, R, t, s = _labels(frame)
+    t = t + 0.01
     leak = MaskNoise(leak=(0.2, 0.2))
     masks = np.stack(
         [corrupt_mask(frame.mask, i, leak, np.random.default_rng(i), depth=frame.depth_mm) for i in ids]
@@ -111,12 +113,8 @@ def test_given_category_priors_replace_the_bundled_ones(scene, tmp_path) -> None
     from catre.pipeline import make_refiner
 
     frame, K = scene
-    lab = frame.label
-    ids = [int(i) for i in lab["instance_ids"]]
-    cats = [catre.CATEGORIES[int(c) - 1] for c in lab["class_ids"]]
-    R = np.asarray(lab["rotations"], np.float64)
-    t = np.asarray(lab["translations"], np.float64) + 0.01
-    s = np.asarray(lab["size"], np.float64) * np.asarray(lab["scales"], np.float64)[:, None]
+    ids, cats, R, t, s = _labels(frame)
+    t = t + 0.01
     masks = np.stack([frame.mask == i for i in ids])
     model = catre.Refiner.from_pretrained().model
     base = make_refiner("catre", model).refine_frame(frame.depth_mm, K, masks, cats, R, t, s)

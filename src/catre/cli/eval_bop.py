@@ -103,26 +103,3 @@ def run_bop(args: argparse.Namespace) -> int:
         atomic_write_text(args.json, json.dumps(_json_ready(out), indent=2, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
     return 0
-    rep = evaluate_bop(
-        args.results,
-        args.data,
-        args.models,
-        errors=args.errors,
-        per_object=args.per_object,
-        targets=args.targets,
-        visib_min=args.visib_min,
-        vsd_delta=args.vsd_delta,
-        progress=not args.no_progress,
-    )
-    print(f"{'':>10} {'AR_MSSD':>8} {'AR_MSPD':>8} {'AR_VSD':>8} {'AR':>8} {'n_gt':>6}")
-    for name, s in rep.rows:
-        cells = " ".join(f"{_fmt(s[k]):>8}" for k in ("AR_MSSD", "AR_MSPD", "AR_VSD", "AR"))
-        print(f"{name:>10} {cells} {s['n_gt']:>6}")
-    print("(AR: average recall, a fraction in [0, 1]; n_gt: gt instances evaluated)")
-    if rep.n_unused:
-        print(f"{rep.n_unused} estimate(s) are for images outside the evaluation and were not used")
-    if args.json:
-        summary = {**rep.summary, **out}
-        atomic_write_text(args.json, json.dumps(_json_ready(summary), indent=2, allow_nan=False) + "\n")
-        print(f"wrote {args.json}")
-    return 0
