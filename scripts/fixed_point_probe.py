@@ -3,13 +3,15 @@
 far each iteration walks away (MODEL_CARD.md, "Iterations").
 
     python scripts/fixed_point_probe.py [--data data/synth/val] [--frames 40] [--ckpt PT]
-        [--iters 4] [--fit-gate]
+        [--iters 4] [--fit-gate] [--turn-deg D --axis {x,y,z}]
 
 A refiner that has converged should leave a correct pose where it is (up to its noise floor); one
 that keeps moving accumulates the walk in tracking, where each estimate is the next init, and
 loses accuracy with more iterations. Exact masks, the model's own N_o points, the dataset's
-ground-truth sizes. Prints, per category, the mean rotation error (degrees; symmetric classes
-about their axis) and translation error (cm) after each iteration.
+ground-truth sizes. ``--turn-deg D`` starts each object D degrees off about one axis of its own
+frame instead (MODEL_CARD.md, "Rotation about the up axis"). Prints, per category, the mean
+rotation error (degrees; symmetric classes about their axis) and translation error (cm) after each
+iteration.
 """
 
 from __future__ import annotations
@@ -20,12 +22,18 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from catre.data.nocs import list_frames, read_frame
 from catre.eval.pose import rotation_error_deg, translation_error_cm
 from catre.geometry.symmetry import is_symmetric
 from catre.model import load_checkpoint, load_pretrained
 from catre.refiner import Refiner
+
+
+def _turn(axis: str, deg: float) -> np.ndarray:
+    """(3, 3) rotation by ``deg`` degrees about the object's ``axis`` ("x", "y" or "z")."""
+    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
 
 
 def main() -> None:
@@ -35,6 +43,14 @@ def main() -> None:
     ap.add_argument("--ckpt", help="a catre checkpoint (default: the shipped weights)")
     ap.add_argument("--iters", type=int, default=4)
     ap.add_argument("--fit-gate", action="store_true", help="with the fit gate (catre.Refiner.fit_gate)")
+    ap.add_argument(
+        "--turn-deg",
+        type=float,
+        default=0.0,
+        help="start this far from the truth, turned about one axis of the object's own frame "
+        "(sign alternating per object): how much of a small error is corrected",
+    )
+    ap.add_argument("--axis", choices="xyz", default="y", help="the axis of --turn-deg (y: up, the yaw)")
     ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args()
     model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
@@ -49,7 +65,7 @@ def main() -> None:
         if not f.objects or f.mask is None:
             continue
         masks = np.stack([f.mask == o.inst_id for o in f.objects])
-        R = np.stack([o.R for o in f.objects])
+        R = np.stack([o.R @ _turn(args.axis, args.turn_deg * (-1) ** i) for i, o in enumerate(f.objects)])
         t = np.stack([o.t for o in f.objects])
         s = np.stack([o.size for o in f.objects])
         cats = [o.category for o in f.objects]
@@ -70,7 +86,8 @@ def main() -> None:
         for c in sorted(rot)
     }
     its = " ".join(f"it{k + 1}" for k in range(args.iters))
-    print(f"started at the ground truth ({len(frames)} frames of {args.data}); mean error after {its}")
+    start = f"{args.turn_deg:g} deg about its {args.axis} axis from" if args.turn_deg else "at"
+    print(f"started {start} the ground truth ({len(frames)} frames of {args.data}); mean error after {its}")
     print("| category | n | rotation (deg) | translation (cm) |\n|---|---|---|---|")
     for c, row in table.items():
         r = ", ".join(f"{v:.2f}" for v in row["rot_deg"])

@@ -14,7 +14,7 @@ object one of them), rendered with the depth-sensor model, and given SPD-profile
 - the leakage sweep: exact masks plus 0, 5, 10 and 20 % background (support-plane) pixels.
 
 On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE (also
-with the fit gate, the re-crop and the plane removal) run
+with the fit gate, the fit gate with the init competing, the re-crop and the plane removal) run
 through :func:`catre.pipeline.refine_dataset` on identical inputs (same masks, same sampled
 points, same seeds). Reported: the NOCS protocol for every method and every CATRE iteration,
 5°2cm / IoU75 / 2cm per class, and the relative size error per class before and after. Writes
@@ -114,7 +114,7 @@ def main() -> None:
         "--methods",
         nargs="+",
         metavar="SHORT",
-        help="only these methods (none, icp, icp_scale, icp_plane, catre, catre_gate, ...)",
+        help="only these methods (none, icp, icp_scale, icp_plane, catre, catre_gate, catre_gate_init, ...)",
     )
     args = ap.parse_args()
     priors = load_mean_shapes(args.priors) if args.priors else None
@@ -149,6 +149,9 @@ def main() -> None:
         )  # fmt: skip
     methods["CATRE"] = ("catre", {"fit_gate": False}, "catre")
     methods["CATRE, fit gate"] = ("catre", {"fit_gate": True}, "catre_gate")
+    methods["CATRE, fit gate with the init"] = (
+        "catre", {"fit_gate": True, "gate_init": True}, "catre_gate_init"
+    )  # fmt: skip
     methods["CATRE, re-crop each iteration"] = ("catre", {"recrop": True, "fit_gate": False}, "catre_recrop")
     methods["CATRE, plane removed"] = ("catre", {"remove_plane": True, "fit_gate": False}, "catre_plane")
     methods["CATRE, plane removed + re-crop"] = (
@@ -179,7 +182,7 @@ def main() -> None:
             refine_dataset(data, init, path, refiner, progress=False, overwrite=True)
             timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
             raw = read_raw_results(path)
-            if name in ("CATRE", "CATRE, fit gate"):
+            if name in ("CATRE", "CATRE, fit gate", "CATRE, fit gate with the init"):
                 for k, rep in enumerate(evaluate_iterations(raw)):
                     if k:
                         table[f"{name} iteration {k}"] = rep.summary()  # "CATRE": no gate

@@ -86,6 +86,26 @@ def test_init_noise_moves_the_ball(nocs_root: Path) -> None:
     assert bool((it["size_init"] >= 0.04).all())
 
 
+def test_yaw_noise_turns_about_the_objects_up_axis() -> None:
+    rng = np.random.default_rng(0)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.linalg.det(R)  # a proper rotation
+    t, s = np.array([0.0, 0.0, 0.7]), np.array([0.1, 0.2, 0.1])
+    yaw = InitNoise(rot_std_deg=(10.0,), yaw_prob=1.0)
+    angles = []
+    for _ in range(50):
+        Ri, _, _ = yaw.sample(R, t, s, rng)
+        rel = R.T @ Ri  # in the object frame: a rotation about y only
+        np.testing.assert_allclose(rel[:, 1], [0.0, 1.0, 0.0], atol=1e-12)
+        angles.append(np.degrees(np.arctan2(rel[0, 2], rel[0, 0])))
+    assert 5.0 < np.std(angles) < 15.0  # N(0, 10 deg)
+    some = InitNoise(rot_std_deg=(10.0,), yaw_prob=0.0)
+    tilted = [np.abs((R.T @ some.sample(R, t, s, rng)[0])[:, 1] - [0, 1, 0]).max() > 1e-6 for _ in range(20)]
+    assert all(tilted)  # random axes also tilt the up axis
+    with pytest.raises(ValueError, match="yaw_prob"):
+        InitNoise(yaw_prob=1.5)
+
+
 def test_failed_observation_is_skipped_and_counted(tmp_path: Path) -> None:
     root = tmp_path / "real_test"
     make_nocs_frame(root, "scene_1/0000", zero_depth_ids=(1,))  # mug: no depth inside its mask

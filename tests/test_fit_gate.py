@@ -85,6 +85,27 @@ def test_kept_fits_never_decrease(turn: float, start_deg: float, iters: int) -> 
     np.testing.assert_allclose(out.fit, fits[-1])
 
 
+def test_with_gate_init_a_right_init_is_never_walked_away_from() -> None:
+    _, R, t, s, prior = _object()
+    obs = (prior[prior[:, 2] < 0.1] * s) @ R.T + t  # on the prior's own points: it fits best at the truth
+    ref = catre.Refiner(turning_model(8.0), fit_gate=True)
+    ref.gate_init = True
+    for iters in (1, 3):  # iteration 1 competes with the init too
+        out = ref.refine(obs, prior, R, t, s, iters=iters)
+        assert len(out.history) == iters
+        assert all(_angle(h[0], R) < 0.1 for h in out.history)  # float32 history
+        np.testing.assert_allclose(out.t, t, atol=1e-6)
+        assert out.fit == pytest.approx(fit_score(obs, prior, R, t, s))
+    # an init 24° off is left as soon as an iteration fits better
+    start = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(24)) @ R
+    ref.model = ref._net = turning_model(-8.0)
+    out = ref.refine(obs, prior, start, t, s, iters=3)
+    assert [round(_angle(h[0], R)) for h in out.history] == [16, 8, 0]
+    # without the fit gate there is nothing to compete with
+    ref.fit_gate = False
+    assert round(_angle(ref.refine(obs, prior, R, t, s, iters=1).R, R)) == 8
+
+
 def test_the_gate_at_the_instance_level() -> None:
     obs, R, t, _, _ = _object()
     model_points = (bundled_prior("camera") * np.array([0.12, 0.09, 0.1])).astype(np.float64)
@@ -103,6 +124,9 @@ def test_the_switch_defaults_and_is_refused_where_it_cannot_act() -> None:
     assert make_refiner("icp", identity_model()).fit_gate is False  # on by default for CATRE only
     assert make_refiner("catre", identity_model()).fit_gate is True
     assert make_refiner("catre", identity_model(), fit_gate=False).fit_gate is False
+    assert make_refiner("catre", identity_model(), gate_init=True).gate_init is True
+    with pytest.raises(ValueError, match="gate_init"):
+        make_refiner("icp", identity_model(), gate_init=True)
 
 
 def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys) -> None:
@@ -114,6 +138,9 @@ def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys
         assert parser.parse_args([*cmd, "--fit-gate"]).fit_gate is True
         assert parser.parse_args([*cmd, "--no-fit-gate"]).fit_gate is False
         assert parser.parse_args(cmd).fit_gate is None  # default: on for CATRE
+    track = ["track", "--data", "d", "--out", "o"]
+    assert parser.parse_args(track).gate_init is True  # the tracker's default
+    assert parser.parse_args([*track, "--no-gate-init"]).gate_init is False
     code = main(["refine", "--data", str(tmp_path), "--init", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--method", "icp", "--fit-gate"])  # fmt: skip
     assert code == 1 and "--fit-gate" in capsys.readouterr().err

@@ -110,6 +110,25 @@ def test_tracker_reinitialises(sequence: Path) -> None:
     assert {u.status for u in none.values()} == {"no_init"} and all(u.R is None for u in none.values())
 
 
+def test_the_previous_estimate_competes_in_the_fit_gate(sequence: Path) -> None:
+    from test_fit_gate import turning_model
+
+    f0 = _frames(sequence, 1)[0]
+    masks = {o.inst_id: f0.mask == o.inst_id for o in f0.objects}
+    cats = {o.inst_id: o.category for o in f0.objects}
+    gt = {o.inst_id: (o.R, o.t, o.size) for o in f0.objects}
+    ref = catre.Refiner(turning_model(8.0), fit_gate=True)  # turns 8° whatever it sees
+    err = {}
+    for hold in (True, False):
+        tr = Tracker(ref, iters=2, gate_init=hold)
+        for frame in range(3):  # a still scene: the right pose stays right
+            out = tr.step(frame, f0.depth, f0.intrinsics, masks, cats, gt if frame == 0 else None)
+        err[hold] = {k: np.degrees(geodesic_angle(u.R, gt[k][0])) for k, u in out.items()}
+    assert ref.gate_init is False  # the tracker's choice did not stick to the refiner
+    assert all(round(e) == 24 for e in err[False].values())  # 8° a frame: iteration 1 always kept
+    assert all(e < 8.0 for e in err[True].values())  # a turn is kept only when it fits better
+
+
 def test_jitter_matches_captra_magnitudes() -> None:
     R, t, s = np.eye(3), np.zeros(3), np.array([0.1, 0.2, 0.1])
     draws = [jitter_pose(R, t, s, rng=i) for i in range(400)]
@@ -134,6 +153,7 @@ def test_track_cli(sequence: Path, tmp_path: Path, capsys) -> None:
     assert len(list(out.glob("results_*.pkl"))) == N_FRAMES
     m = json.loads((out / "tracking_metrics.json").read_text())
     assert {"miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "per_class", "hz"} <= set(m)
+    assert m["fit_gate"] is True and m["gate_init"] is True  # the tracker's defaults, recorded
 
 
 # ----------------------------------------------------------------------------- eval tracking, --init

@@ -149,8 +149,10 @@ class FrameRefiner(abc.ABC):
     #: observation switches (the robustness ablations); :meth:`refine_frame` can override them
     recrop: bool = False
     remove_plane: bool = False
-    #: CATRE's fit gate (:attr:`Refiner.fit_gate`); the baselines have no iterations to gate
+    #: CATRE's fit gate (:attr:`Refiner.fit_gate`, :attr:`Refiner.gate_init`); the baselines have
+    #: no iterations to gate
     fit_gate: bool = False
+    gate_init: bool = False
     #: category -> prior points (box side 1) used instead of the bundled priors when
     #: :meth:`refine_frame` gets category names (e.g. :func:`catre.data.priors.load_mean_shapes`
     #: of SPD's mean shapes); None: the bundled ones
@@ -234,6 +236,7 @@ class FrameRefiner(abc.ABC):
         object_seeds: Sequence[Any] | None = None,
         recrop: bool | None = None,
         remove_plane: bool | None = None,
+        gate_init: bool | None = None,
     ) -> FrameRefineResult:
         """Refine every object of one RGB-D frame in one batch (observations built here).
 
@@ -263,6 +266,8 @@ class FrameRefiner(abc.ABC):
                 per iteration) instead of only around the init; default :attr:`recrop`.
             remove_plane: drop the mask points on (or behind) the frame's support plane
                 (:func:`catre.data.observation.fit_support_plane`); default :attr:`remove_plane`.
+            gate_init: the init competes in the fit gate (:attr:`Refiner.gate_init`; the
+                tracker's previous estimate); default :attr:`gate_init`.
 
         Raises:
             ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
@@ -355,7 +360,12 @@ class FrameRefiner(abc.ABC):
                                              idx, iters)  # fmt: skip
             else:
                 s_in = None if self.instance else s0[idx]
-                out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters=iters)
+                kept = self.gate_init
+                self.gate_init = kept if gate_init is None else bool(gate_init)
+                try:
+                    out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters=iters)
+                finally:
+                    self.gate_init = kept
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -478,6 +488,13 @@ class Refiner(FrameRefiner):
     #: each time (MODEL_CARD.md, "Iterations"). Not applied with :attr:`recrop` (each iteration
     #: then sees another cloud, so the fits do not compare).
     fit_gate: bool = True
+    #: With the fit gate, the init competes too: it is kept until an iteration fits better
+    #: (``history[k]`` may be the init). Meant for tracking (:class:`catre.Tracker` turns it on),
+    #: where the init is the previous frame's estimate and often already right: tracking rotation
+    #: error 5.7° -> 4.6° (MODEL_CARD.md, "Tracking"). Off for single-shot refinement, where the
+    #: mean-shape fit cannot tell a rough init from a refined pose well enough (real-shape test
+    #: 5°2cm -3 points).
+    gate_init: bool = False
 
     def __init__(
         self,
@@ -597,7 +614,9 @@ class Refiner(FrameRefiner):
 
         hist_R, hist_t, hist_s = self._run(obs, pri, R0, t0, s0, iters)
         fits = self._fits(lambda k: fit_score(obs, pri, hist_R[k], hist_t[k], hist_s[k]), iters)
-        hist_R, hist_t, hist_s, fit = self._gate(fits, hist_R, hist_t, hist_s)
+        hist_R, hist_t, hist_s, fit = self._gate(
+            fits, (hist_R, hist_t, hist_s), (R0, t0, s0), lambda: fit_score(obs, pri, R0, t0, s0)
+        )
 
         if single:
             history = [(hist_R[k, 0], hist_t[k, 0], hist_s[k, 0]) for k in range(iters)]
@@ -619,7 +638,9 @@ class Refiner(FrameRefiner):
         surf = np.stack([instance_prior(m - c, "fps", min(256, len(m)), seed=self.seed)
                          for m, c in zip(models, centre, strict=True)]) / size[:, None]  # fmt: skip
         fits = self._fits(lambda k: fit_score(obs, surf, hist_R[k], hist_t[k], size), iters)
-        hist_R, hist_t, _, fit = self._gate(fits, hist_R, hist_t, hist_s)
+        hist_R, hist_t, _, fit = self._gate(
+            fits, (hist_R, hist_t, hist_s), (R0, t_box, size), lambda: fit_score(obs, surf, R0, t_box, size)
+        )
         hist_t -= np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
         s_out = size.astype(np.float32)
         if single:
@@ -633,19 +654,30 @@ class Refiner(FrameRefiner):
         """``(iters, B)`` fit scores: every iteration's with the fit gate, else the last one's only."""
         return np.stack([score(k) for k in (range(iters) if self.fit_gate else [iters - 1])])
 
-    def _gate(self, fits: np.ndarray, *hist: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _gate(self, fits: np.ndarray, hist: tuple[np.ndarray, ...], init: tuple[np.ndarray, ...],
+              init_fit: Any) -> tuple[np.ndarray, ...]:  # fmt: skip
         """The per-iteration estimates kept by the fit gate (:attr:`fit_gate`) and the kept
-        estimates' fit ``(B,)``: ``fits (K, B)`` (K = 1 without the gate) and arrays
-        ``(iters, B, ...)`` -> the same arrays, then the fit. Ties keep the earlier estimate; a
-        NaN fit (no points, a non-finite pose) never replaces a kept one."""
+        estimates' fit ``(B,)``: ``fits (K, B)`` (K = 1 without the gate), ``hist`` arrays
+        ``(iters, B, ...)``, ``init`` their ``(B, ...)`` starting values and ``init_fit()`` its
+        ``(B,)`` fit (called for :attr:`gate_init` only) -> the ``hist`` arrays, then the fit.
+        Ties keep the earlier estimate; a NaN fit (no points, a non-finite pose) never replaces a
+        kept one."""
         B = fits.shape[1]
-        if len(fits) == 1:
+        with_init = self.fit_gate and self.gate_init
+        if len(fits) == 1 and not with_init:
             return (*hist, fits[0])
+        if with_init:  # the init as iteration 0, dropped again below
+            fits = np.concatenate([np.asarray(init_fit(), np.float64).reshape(1, B), fits])
+            hist = tuple(
+                np.concatenate([np.asarray(x, h.dtype)[None], h]) for h, x in zip(hist, init, strict=True)
+            )
         cols = np.arange(B)
         score = np.where(np.isfinite(fits), fits, -np.inf)
         keep = np.zeros(fits.shape, dtype=np.int64)
         for k in range(1, len(fits)):
             keep[k] = np.where(score[k] > score[keep[k - 1], cols], k, keep[k - 1])
+        if with_init:
+            keep = keep[1:]
         return (*(h[keep, cols] for h in hist), fits[keep[-1], cols])
 
     def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
@@ -686,4 +718,3 @@ class Refiner(FrameRefiner):
             f"Refiner(config=n_obs={self.config.n_obs}, n_prior={self.config.n_prior}, "
             f"device={self.device}, precision={self.precision})"
         )
-

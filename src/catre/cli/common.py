@@ -115,6 +115,17 @@ def add_fit_gate_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_gate_init_arg(p: argparse.ArgumentParser, default: bool) -> None:
+    """``--gate-init`` / ``--no-gate-init``: :attr:`catre.Refiner.gate_init` (with the fit gate)."""
+    p.add_argument(
+        "--gate-init",
+        action=argparse.BooleanOptionalAction,
+        default=default,
+        help="with the fit gate, the init competes too: it is kept until an iteration fits better "
+        f"(catre.Refiner.gate_init; default {'on' if default else 'off'})",
+    )
+
+
 def fit_gate_of(args: argparse.Namespace) -> bool:
     """``--fit-gate`` resolved: on unless ``--no-fit-gate``, or ``--official`` without
     ``--fit-gate`` (the released weights run as the reference does, to reproduce its numbers)."""

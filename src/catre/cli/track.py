@@ -7,6 +7,7 @@ import argparse
 
 from .common import (
     add_fit_gate_arg,
+    add_gate_init_arg,
     add_model_args,
     add_observation_args,
     add_priors_arg,
@@ -58,6 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_model_args(p)
     add_observation_args(p)
     add_fit_gate_arg(p)
+    add_gate_init_arg(p, default=True)
     add_priors_arg(p)
     p.set_defaults(func=run)
 
@@ -77,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     ref.priors = load_priors_arg(args)
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
-                          progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip
+                          progress=not args.no_progress, overwrite=args.overwrite,
+                          gate_init=args.gate_init)  # fmt: skip
     print(
         f"tracked {rep.sequences} sequence(s), {rep.frames} frames, {rep.updates} object updates "
         f"({rep.reinits} (re-)initialisations, {rep.lost} lost) -> {rep.out}"

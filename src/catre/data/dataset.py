@@ -173,6 +173,11 @@ class InitNoise:
             applied after ``size_std`` when not empty. Real estimators are off by 8-25 % of the
             size, far more than the reference's centimetre noise; without it the TS-Head never
             sees a size error worth correcting.
+        yaw_prob: share of samples whose rotation noise turns about the object's own y (up) axis
+            instead of a random axis (same angle std). The reference's random axes leave the
+            rotation about the up axis unlearned for camera, laptop and mug (MODEL_CARD.md,
+            "Rotation about the up axis"): the symmetric classes, half the data, only ever
+            ask for the up axis.
     """
 
     rot_std_deg: tuple[float, ...] = (10.0, 5.0, 2.5, 1.25)
@@ -182,13 +187,24 @@ class InitNoise:
     min_z: float = 0.1
     min_size: float = 0.04
     size_rel_std: tuple[float, ...] = ()
+    yaw_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.yaw_prob <= 1.0:
+            raise ValueError(f"yaw_prob must be in [0, 1], got {self.yaw_prob}")
 
     def sample(
         self, R: np.ndarray, t: np.ndarray, size: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Noisy ``(R (3, 3), t (3,), size (3,))`` around the given pose."""
         rs = math.radians(float(rng.choice(self.rot_std_deg)))
-        R_i = perturb_rotation(R, rs, rng, max_angle=math.radians(self.max_rot_deg), mode="axis")
+        cap = math.radians(self.max_rot_deg)
+        if self.yaw_prob and rng.random() < self.yaw_prob:  # drawn only when set (older streams)
+            a = float(np.clip(rng.normal() * rs, -cap, cap))
+            c, n = math.cos(a), math.sin(a)
+            R_i = R @ np.array([[c, 0.0, n], [0.0, 1.0, 0.0], [-n, 0.0, c]])
+        else:
+            R_i = perturb_rotation(R, rs, rng, max_angle=cap, mode="axis")
         t_i = t + rng.normal(size=3) * float(rng.choice(self.trans_std))
         s_i = size + rng.normal(size=3) * float(rng.choice(self.size_std))
         if self.size_rel_std:  # drawn only when set: older configs keep their random stream

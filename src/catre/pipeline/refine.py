@@ -82,6 +82,7 @@ def make_refiner(
     remove_plane: bool = False,
     fit_gate: bool | None = None,
     priors: Mapping[str, np.ndarray] | None = None,
+    gate_init: bool = False,
 ) -> FrameRefiner:
     """The refiner of a method name.
 
@@ -99,13 +100,18 @@ def make_refiner(
         priors: category -> prior points instead of the bundled priors
             (:attr:`catre.refiner.FrameRefiner.priors`; e.g. SPD's mean shapes through
             :func:`catre.data.priors.load_mean_shapes`), for every method alike.
+        gate_init: :attr:`catre.Refiner.gate_init` (``"catre"`` with the fit gate only).
     """
     if fit_gate and method != "catre":
         raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
+    if gate_init and method != "catre":
+        raise ValueError(f"gate_init: a CATRE option; method {method!r} does not take it")
     ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
                 icp_max_iter)  # fmt: skip
     ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
     ref.fit_gate = method == "catre" if fit_gate is None else bool(fit_gate)
+    if method == "catre":
+        ref.gate_init = bool(gate_init)
     if priors is not None:
         if ref.instance:
             raise ValueError("priors: category priors do not apply to an instance-level refiner")

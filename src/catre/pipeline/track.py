@@ -145,6 +145,7 @@ def track_sequences(
     vis: int = 0,
     progress: bool = True,
     overwrite: bool = False,
+    gate_init: bool = True,
 ) -> TrackRunReport:
     """Track every labelled object of the sequences under ``data`` (module doc).
 
@@ -157,6 +158,8 @@ def track_sequences(
         min_points: fewer observed points and the object is lost.
         vis: save the first ``vis`` frames annotated in ``out/vis``.
         overwrite: replace the results already in ``out`` (otherwise refused).
+        gate_init: :class:`catre.Tracker`'s ``gate_init`` (the previous estimate competes in the
+            fit gate).
 
     Raises:
         FileNotFoundError / ValueError: no frames, an unreadable init file, or an init file
@@ -196,7 +199,7 @@ def track_sequences(
     Tracker(refiner, iters, min_points=min_points, max_step=max_step)  # bad arguments fail before any work
     bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
     for scene, fids in seqs.items():
-        tracker = Tracker(refiner, iters, min_points=min_points, max_step=max_step)
+        tracker = Tracker(refiner, iters, min_points=min_points, max_step=max_step, gate_init=gate_init)
         seen: set[int] = set()
         started: set[int] = set()
         for fid in fids:
@@ -295,6 +298,8 @@ def track_sequences(
         "init_entries_unmatched": rep.unmatched,
         "untracked_objects": rep.untracked,
         "no_init_updates": rep.no_init_updates,
+        "fit_gate": bool(getattr(refiner, "fit_gate", False)),
+        "gate_init": bool(gate_init and getattr(refiner, "fit_gate", False)),
     }
     atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
     return rep

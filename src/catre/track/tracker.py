@@ -154,6 +154,10 @@ class Tracker:
             way) has diverged.
         initializer: called as ``initializer(key)`` for objects that need an init and have none
             in ``inits``; returns ``(R, t, s)`` or None.
+        gate_init: the previous estimate competes in CATRE's fit gate
+            (:attr:`catre.Refiner.gate_init`): an object's pose changes only when a refinement
+            explains the frame better, so a network that does not stop at the truth does not
+            drift. Needs the refiner's fit gate; other refiners ignore it.
     """
 
     def __init__(
@@ -164,6 +168,7 @@ class Tracker:
         max_step: float = 0.1,
         max_size_change: float = 1.5,
         initializer: Callable[[Hashable], PoseTuple | None] | None = None,
+        gate_init: bool = True,
     ) -> None:
         if min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
@@ -177,6 +182,7 @@ class Tracker:
         self.max_step = float(max_step)
         self.max_size_change = float(max_size_change)
         self.initializer = initializer
+        self.gate_init = bool(gate_init)
         self.states: dict[Hashable, TrackState] = {}
 
     def reset(self, key: Hashable | None = None) -> None:
@@ -257,7 +263,17 @@ class Tracker:
         s0 = np.stack([p[2] for p in poses])
         m = np.stack([np.asarray(masks[k], dtype=bool) for k in keys])
         res = self.refiner.refine_frame(
-            depth, K, m, cats, R0, t0, s0, self.iters, depth_scale=depth_scale, min_points=self.min_points
+            depth,
+            K,
+            m,
+            cats,
+            R0,
+            t0,
+            s0,
+            self.iters,
+            depth_scale=depth_scale,
+            min_points=self.min_points,
+            gate_init=self.gate_init,
         )
         for i, key in enumerate(keys):
             init = (R0[i], t0[i], s0[i])

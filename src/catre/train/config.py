@@ -72,6 +72,7 @@ class NoiseSection:
     min_z: float = 0.1
     min_size: float = 0.04
     size_rel_std: list[float] = field(default_factory=list)  # relative size noise (log-normal), off
+    yaw_prob: float = 0.0  # share of rotation noise about the object's up axis (InitNoise.yaw_prob)
 
 
 @dataclass

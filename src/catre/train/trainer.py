@@ -153,7 +153,7 @@ def build_dataset(cfg: TrainConfig, split: SplitSection, root: Path, train: bool
     n = cfg.noise
     noise = InitNoise(
         tuple(n.rot_std_deg), tuple(n.trans_std), tuple(n.size_std), n.max_rot_deg, n.min_z, n.min_size,
-        tuple(n.size_rel_std),
+        tuple(n.size_rel_std), n.yaw_prob,
     )  # fmt: skip
     a = cfg.augment
     depth_aug = (
