@@ -50,7 +50,9 @@ def main() -> None:
         help="start this far from the truth, turned about one axis of the object's own frame "
         "(sign alternating per object): how much of a small error is corrected",
     )
-    ap.add_argument("--axis", choices="xyz", default="y", help="the axis of --turn-deg (y: up, the yaw)")
+    ap.add_argument(
+        "--axis", choices=("x", "y", "z"), default="y", help="the axis of --turn-deg (y: up, the yaw)"
+    )
     ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args()
     model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
@@ -94,7 +96,8 @@ def main() -> None:
         t_ = ", ".join(f"{v:.2f}" for v in row["trans_cm"])
         print(f"| {c} | {row['n']} | {r} | {t_} |")
     if args.json:
-        Path(args.json).write_text(json.dumps(table, indent=1))
+        start = {"turn_deg": args.turn_deg, "axis": args.axis, "ckpt": args.ckpt or "shipped"}
+        Path(args.json).write_text(json.dumps({**start, "categories": table}, indent=1))
 
 
 if __name__ == "__main__":

@@ -106,6 +106,24 @@ def test_with_gate_init_a_right_init_is_never_walked_away_from() -> None:
     assert round(_angle(ref.refine(obs, prior, R, t, s, iters=1).R, R)) == 8
 
 
+def test_gate_init_at_the_instance_level_and_with_a_diverging_network() -> None:
+    _, R, t, s, prior = _object()
+    model_points = prior * s + np.array([0.03, -0.02, 0.05])  # the model's origin is off its box centre
+    obs = (model_points[prior[:, 2] < 0.1]) @ R.T + t
+    ref = catre.Refiner(turning_model(8.0, "catre_instance_256"), fit_gate=True)
+    ref.gate_init = True
+    out = ref.refine(obs, model_points, R, t, iters=2)
+    assert _angle(out.R, R) < 0.1
+    np.testing.assert_allclose(out.t, t, atol=1e-5)  # back at the model's origin
+    # a network whose every estimate is NaN is not rescued by its init: the failure stays visible
+    broken = identity_model()
+    with torch.no_grad():
+        broken.ts_head.fc_t.bias.fill_(float("nan"))
+    bad = catre.Refiner(broken, fit_gate=True)
+    bad.gate_init = True
+    assert np.isnan(bad.refine(obs, "camera", R, t, s, iters=2).t).all()
+
+
 def test_the_gate_at_the_instance_level() -> None:
     obs, R, t, _, _ = _object()
     model_points = (bundled_prior("camera") * np.array([0.12, 0.09, 0.1])).astype(np.float64)
@@ -127,6 +145,9 @@ def test_the_switch_defaults_and_is_refused_where_it_cannot_act() -> None:
     assert make_refiner("catre", identity_model(), gate_init=True).gate_init is True
     with pytest.raises(ValueError, match="gate_init"):
         make_refiner("icp", identity_model(), gate_init=True)
+    for opts in ({"fit_gate": False}, {"recrop": True}):
+        with pytest.raises(ValueError, match="gate_init: needs the fit gate"):
+            make_refiner("catre", identity_model(), gate_init=True, **opts)
 
 
 def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys) -> None:

@@ -236,7 +236,7 @@ class FrameRefiner(abc.ABC):
         object_seeds: Sequence[Any] | None = None,
         recrop: bool | None = None,
         remove_plane: bool | None = None,
-        gate_init: bool | None = None,
+        gate_init: bool | Sequence[bool] | np.ndarray | None = None,
     ) -> FrameRefineResult:
         """Refine every object of one RGB-D frame in one batch (observations built here).
 
@@ -267,7 +267,8 @@ class FrameRefiner(abc.ABC):
             remove_plane: drop the mask points on (or behind) the frame's support plane
                 (:func:`catre.data.observation.fit_support_plane`); default :attr:`remove_plane`.
             gate_init: the init competes in the fit gate (:attr:`Refiner.gate_init`; the
-                tracker's previous estimate); default :attr:`gate_init`.
+                tracker's previous estimate), for all objects or per object ``(B,)`` bool;
+                default :attr:`gate_init`. Not applied with ``recrop``.
 
         Raises:
             ValueError: frame-level problems (shapes, depth, K, non-rotations); a failing *object*
@@ -354,18 +355,20 @@ class FrameRefiner(abc.ABC):
         hist_s = np.broadcast_to(s0.astype(np.float32), (iters, B, 3)).copy()
         idx = np.flatnonzero(ok)
         fit = np.full(B, np.nan)
+        gated = np.broadcast_to(np.asarray(self.gate_init if gate_init is None else gate_init, bool), (B,))
         if len(idx):
-            if recrop and iters > 1:
-                out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx], s0[idx],
-                                             idx, iters)  # fmt: skip
-            else:
-                s_in = None if self.instance else s0[idx]
-                kept = self.gate_init
-                self.gate_init = kept if gate_init is None else bool(gate_init)
-                try:
+            kept = self.gate_init
+            try:  # the gate reads the attribute; the per-object choice holds for this call only
+                if recrop and iters > 1:  # no fit gate with recrop (each iteration sees another cloud)
+                    self.gate_init = False
+                    out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx],
+                                                 s0[idx], idx, iters)  # fmt: skip
+                else:
+                    s_in = None if self.instance else s0[idx]
+                    self.gate_init = gated[idx]  # type: ignore[assignment]
                     out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters=iters)
-                finally:
-                    self.gate_init = kept
+            finally:
+                self.gate_init = kept
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -493,7 +496,8 @@ class Refiner(FrameRefiner):
     #: where the init is the previous frame's estimate and often already right: tracking rotation
     #: error 5.7° -> 4.6° (MODEL_CARD.md, "Tracking"). Off for single-shot refinement, where the
     #: mean-shape fit cannot tell a rough init from a refined pose well enough (real-shape test
-    #: 5°2cm -3 points).
+    #: 5°2cm -3 points). Ties keep the init. Set per call, per object, by
+    #: :meth:`refine_frame`'s ``gate_init``.
     gate_init: bool = False
 
     def __init__(
@@ -663,9 +667,13 @@ class Refiner(FrameRefiner):
         Ties keep the earlier estimate; a NaN fit (no points, a non-finite pose) never replaces a
         kept one."""
         B = fits.shape[1]
-        with_init = self.fit_gate and self.gate_init
-        if len(fits) == 1 and not with_init:
+        gated = np.broadcast_to(np.asarray(self.gate_init, bool), (B,)) & self.fit_gate
+        # an object none of whose iterations has a fit (diverged) is not rescued by its init:
+        # its last pose stays, and refine_frame reports the divergence
+        gated = gated & np.isfinite(fits).any(axis=0)
+        if len(fits) == 1 and not gated.any():
             return (*hist, fits[0])
+        with_init = bool(gated.any())
         if with_init:  # the init as iteration 0, dropped again below
             fits = np.concatenate([np.asarray(init_fit(), np.float64).reshape(1, B), fits])
             hist = tuple(
@@ -676,6 +684,8 @@ class Refiner(FrameRefiner):
         keep = np.zeros(fits.shape, dtype=np.int64)
         for k in range(1, len(fits)):
             keep[k] = np.where(score[k] > score[keep[k - 1], cols], k, keep[k - 1])
+            if with_init and k == 1:  # an object without the init in the gate takes iteration 1
+                keep[1] = np.where(gated, keep[1], 1)
         if with_init:
             keep = keep[1:]
         return (*(h[keep, cols] for h in hist), fits[keep[-1], cols])

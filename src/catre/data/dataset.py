@@ -176,8 +176,8 @@ class InitNoise:
         yaw_prob: share of samples whose rotation noise turns about the object's own y (up) axis
             instead of a random axis (same angle std). The reference's random axes leave the
             rotation about the up axis unlearned for camera, laptop and mug (MODEL_CARD.md,
-            "Rotation about the up axis"): the symmetric classes, half the data, only ever
-            ask for the up axis.
+            "Rotation about the up axis"). It also draws symmetric objects, for which such a
+            turn carries no loss.
     """
 
     rot_std_deg: tuple[float, ...] = (10.0, 5.0, 2.5, 1.25)

@@ -106,6 +106,8 @@ def make_refiner(
         raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
     if gate_init and method != "catre":
         raise ValueError(f"gate_init: a CATRE option; method {method!r} does not take it")
+    if gate_init and (fit_gate is False or recrop):
+        raise ValueError("gate_init: needs the fit gate, which is not applied with recrop")
     ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
                 icp_max_iter)  # fmt: skip
     ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)

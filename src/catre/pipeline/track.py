@@ -285,6 +285,7 @@ def track_sequences(
         return rep
     # the same pairing as `catre eval tracking` on the written files: one implementation
     rep.metrics = pair_tracking_results(written).evaluate()
+    gates = bool(getattr(refiner, "fit_gate", False)) and not (refiner.recrop and iters > 1)
     rep.summary = {
         **rep.metrics.summary(),
         "hz": rep.hz,
@@ -298,8 +299,10 @@ def track_sequences(
         "init_entries_unmatched": rep.unmatched,
         "untracked_objects": rep.untracked,
         "no_init_updates": rep.no_init_updates,
-        "fit_gate": bool(getattr(refiner, "fit_gate", False)),
-        "gate_init": bool(gate_init and getattr(refiner, "fit_gate", False)),
+        # the effective switches: neither gate acts when each iteration re-crops
+        "fit_gate": gates,
+        "gate_init": bool(gate_init and gates),
+        "recrop": bool(refiner.recrop),
     }
     atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
     return rep

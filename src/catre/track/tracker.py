@@ -154,10 +154,11 @@ class Tracker:
             way) has diverged.
         initializer: called as ``initializer(key)`` for objects that need an init and have none
             in ``inits``; returns ``(R, t, s)`` or None.
-        gate_init: the previous estimate competes in CATRE's fit gate
-            (:attr:`catre.Refiner.gate_init`): an object's pose changes only when a refinement
-            explains the frame better, so a network that does not stop at the truth does not
-            drift. Needs the refiner's fit gate; other refiners ignore it.
+        gate_init: a tracked object's previous estimate competes in CATRE's fit gate
+            (:attr:`catre.Refiner.gate_init`): its pose changes only when a refinement explains
+            the frame better, so a network that does not stop at the truth does not drift. Not
+            for (re-)initialised objects (a supplied init is refined as in single-shot use), not
+            with the refiner's ``recrop``; needs its fit gate; other refiners ignore it.
     """
 
     def __init__(
@@ -273,7 +274,7 @@ class Tracker:
             self.iters,
             depth_scale=depth_scale,
             min_points=self.min_points,
-            gate_init=self.gate_init,
+            gate_init=[self.gate_init and w is None for w in why],  # tracked objects, not new inits
         )
         for i, key in enumerate(keys):
             init = (R0[i], t0[i], s0[i])

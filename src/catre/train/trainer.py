@@ -152,8 +152,9 @@ def build_dataset(cfg: TrainConfig, split: SplitSection, root: Path, train: bool
                   n_obs: int, n_prior: int) -> ObjectSampleDataset:  # fmt: skip
     n = cfg.noise
     noise = InitNoise(
-        tuple(n.rot_std_deg), tuple(n.trans_std), tuple(n.size_std), n.max_rot_deg, n.min_z, n.min_size,
-        tuple(n.size_rel_std), n.yaw_prob,
+        rot_std_deg=tuple(n.rot_std_deg), trans_std=tuple(n.trans_std), size_std=tuple(n.size_std),
+        max_rot_deg=n.max_rot_deg, min_z=n.min_z, min_size=n.min_size, size_rel_std=tuple(n.size_rel_std),
+        yaw_prob=n.yaw_prob,
     )  # fmt: skip
     a = cfg.augment
     depth_aug = (
