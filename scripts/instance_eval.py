@@ -54,7 +54,8 @@ def main() -> None:
     ap.add_argument("--no-icp", action="store_true", help="skip the ICP baseline (no Open3D)")
     ap.add_argument("--unseen-only", action="store_true", help="with --unseen: that table only")
     ap.add_argument(
-        "--fit-gate", action="store_true", help="add the FPS model with the fit gate (catre.Refiner.fit_gate)"
+        "--fit-gate", action="store_true",
+        help="add rows with the fit gate (catre.Refiner.fit_gate): FPS, box and the unseen-category models",
     )
     args = ap.parse_args()
     out = Path(args.out)
@@ -153,26 +154,32 @@ def main() -> None:
         lines.append(f"| {name} | {' | '.join(cells)} |")
 
     if args.unseen:
+        gates = [False, True] if args.fit_gate else [False]
+        head = "| trained on | tested on | init | refined |" + (" refined, fit gate |" * args.fit_gate)
         lines += ["", "Unseen category (box-corner prior; AUC of ADD(-S) 0-10 cm on the test group):", "",
-                  "| trained on | tested on | init | refined |", "|---|---|---|---|"]  # fmt: skip
+                  head, "|---|---|---|---|" + ("---|" if args.fit_gate else "")]  # fmt: skip
         unseen = {}
         pairs = (("cylinders", "boxes"), ("boxes", "cylinders"))
         for (train_group, test_group), ckpt in zip(pairs, args.unseen, strict=True):
             ids = sorted(k for k, c in cats.items() if c in GROUPS[test_group])
             model = load_checkpoint(ckpt)[0]
-            res = out / f"unseen_{train_group}_to_{test_group}"
-            refine_bop(split, models, init, res, make_refiner("catre", model, fit_gate=False), prior="box",
-                       masks=args.masks[0], progress=False, overwrite=True)  # fmt: skip
-            a0 = evaluate_add(init, split, models, progress=False)
-            a1 = evaluate_add(res / "results.csv", split, models, progress=False)
 
             def auc(rep, ids=ids) -> float:
                 rows = [rep.per_object[i] for i in ids if i in rep.per_object]
                 return float(np.sum([v["auc"] * v["n_gt"] for v in rows]) / np.sum([v["n_gt"] for v in rows]))
 
-            unseen[f"{train_group}->{test_group}"] = {"init": auc(a0), "refined": auc(a1)}
+            entry = {"init": auc(evaluate_add(init, split, models, progress=False))}
+            for gate in gates:
+                res = out / f"unseen_{train_group}_to_{test_group}{'_gate' if gate else ''}"
+                refine_bop(split, models, init, res, make_refiner("catre", model, fit_gate=gate), prior="box",
+                           masks=args.masks[0], progress=False, overwrite=True)  # fmt: skip
+                entry["refined_fit_gate" if gate else "refined"] = auc(
+                    evaluate_add(res / "results.csv", split, models, progress=False)
+                )
+            unseen[f"{train_group}->{test_group}"] = entry
+            cells = " | ".join(f"{v:.1f}" for v in entry.values())
             lines.append(f"| {train_group} ({', '.join(GROUPS[train_group])}) | {test_group} "
-                         f"({', '.join(GROUPS[test_group])}) | {auc(a0):.1f} | {auc(a1):.1f} |")  # fmt: skip
+                         f"({', '.join(GROUPS[test_group])}) | {cells} |")  # fmt: skip
         results["unseen"] = unseen
     lines.append("")
     lines.append(f"({time.perf_counter() - tic:.0f} s; `python scripts/instance_eval.py`)")
