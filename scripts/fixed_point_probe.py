@@ -22,18 +22,13 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from catre.data.nocs import list_frames, read_frame
 from catre.eval.pose import rotation_error_deg, translation_error_cm
+from catre.geometry.rotations import axis_angle_to_matrix
 from catre.geometry.symmetry import is_symmetric
 from catre.model import load_checkpoint, load_pretrained
 from catre.refiner import Refiner
-
-
-def _turn(axis: str, deg: float) -> np.ndarray:
-    """(3, 3) rotation by ``deg`` degrees about the object's ``axis`` ("x", "y" or "z")."""
-    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
 
 
 def main() -> None:
@@ -67,7 +62,9 @@ def main() -> None:
         if not f.objects or f.mask is None:
             continue
         masks = np.stack([f.mask == o.inst_id for o in f.objects])
-        R = np.stack([o.R @ _turn(args.axis, args.turn_deg * (-1) ** i) for i, o in enumerate(f.objects)])
+        signs = (-1.0) ** np.arange(len(f.objects))  # alternating per object
+        turns = axis_angle_to_matrix(args.axis, np.radians(args.turn_deg) * signs)
+        R = np.stack([o.R for o in f.objects]) @ turns
         t = np.stack([o.t for o in f.objects])
         s = np.stack([o.size for o in f.objects])
         cats = [o.category for o in f.objects]

@@ -54,7 +54,8 @@ def main() -> None:
     ap.add_argument("--no-icp", action="store_true", help="skip the ICP baseline (no Open3D)")
     ap.add_argument("--unseen-only", action="store_true", help="with --unseen: that table only")
     ap.add_argument(
-        "--fit-gate", action="store_true",
+        "--fit-gate",
+        action="store_true",
         help="add rows with the fit gate (catre.Refiner.fit_gate): FPS, box and the unseen-category models",
     )
     args = ap.parse_args()
@@ -155,9 +156,9 @@ def main() -> None:
 
     if args.unseen:
         gates = [False, True] if args.fit_gate else [False]
-        head = "| trained on | tested on | init | refined |" + (" refined, fit gate |" * args.fit_gate)
+        cols = ["trained on", "tested on", "init"] + ["refined, fit gate" if g else "refined" for g in gates]
         lines += ["", "Unseen category (box-corner prior; AUC of ADD(-S) 0-10 cm on the test group):", "",
-                  head, "|---|---|---|---|" + ("---|" if args.fit_gate else "")]  # fmt: skip
+                  "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
         unseen = {}
         pairs = (("cylinders", "boxes"), ("boxes", "cylinders"))
         for (train_group, test_group), ckpt in zip(pairs, args.unseen, strict=True):

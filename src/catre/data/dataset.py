@@ -25,7 +25,7 @@ import torch
 from torch.utils.data import Dataset, default_collate
 
 from ..geometry.boxes import model_box
-from ..geometry.rotations import perturb_rotation
+from ..geometry.rotations import axis_angle_to_matrix, perturb_rotation
 from ..geometry.symmetry import CATEGORIES, is_symmetric, y_symmetry_rotations
 from .bop import BopModelInfo, BopScene, list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from .camera import Intrinsics
@@ -200,9 +200,7 @@ class InitNoise:
         rs = math.radians(float(rng.choice(self.rot_std_deg)))
         cap = math.radians(self.max_rot_deg)
         if self.yaw_prob and rng.random() < self.yaw_prob:  # drawn only when set (older streams)
-            a = float(np.clip(rng.normal() * rs, -cap, cap))
-            c, n = math.cos(a), math.sin(a)
-            R_i = R @ np.array([[c, 0.0, n], [0.0, 1.0, 0.0], [-n, 0.0, c]])
+            R_i = R @ axis_angle_to_matrix("y", float(np.clip(rng.normal() * rs, -cap, cap)))
         else:
             R_i = perturb_rotation(R, rs, rng, max_angle=cap, mode="axis")
         t_i = t + rng.normal(size=3) * float(rng.choice(self.trans_std))
