@@ -124,6 +124,45 @@ def test_gate_init_at_the_instance_level_and_with_a_diverging_network() -> None:
     assert np.isnan(bad.refine(obs, "camera", R, t, s, iters=2).t).all()
 
 
+def test_a_per_object_gate_init_holds_for_the_call_only(monkeypatch) -> None:
+    """refine_frame's per-object choice reaches the gate without touching the refiner's
+    attributes (a refiner shared by threads), and only the competing inits are scored."""
+    _, R, t, s, prior = _object()
+    H, W = 48, 64
+    K = np.array([[60.0, 0, W / 2], [0, 60.0, H / 2], [0, 0, 1]])
+    depth = np.full((H, W), 0.7, np.float32)  # a wall of points at the object's depth
+    masks = np.zeros((2, H, W), bool)
+    masks[0, :, : W // 2], masks[1, :, W // 2 :] = True, True
+    Rs, ts, ss = np.stack([R, R]), np.stack([t, t]), np.stack([s, s])
+    ref = catre.Refiner(turning_model(8.0), fit_gate=True)
+    seen: list[object] = []
+    forward = ref._net.forward
+
+    def spy(*args, **kwargs):
+        seen.append(ref.gate_init)
+        return forward(*args, **kwargs)
+
+    monkeypatch.setattr(ref._net, "forward", spy)
+    import catre.refiner as refiner_mod
+
+    scored: list[int] = []
+    real_fit = refiner_mod.fit_score
+
+    def counting_fit(points, *args, **kwargs):
+        scored.append(len(points))
+        return real_fit(points, *args, **kwargs)
+
+    monkeypatch.setattr(refiner_mod, "fit_score", counting_fit)
+    out = ref.refine_frame(depth, K, masks, ["camera"] * 2, Rs, ts, ss, iters=2, gate_init=[True, False],
+                           prior=prior)  # fmt: skip
+    assert seen and all(v is False for v in seen)  # the attribute never changed during the call
+    assert ref.gate_init is False
+    assert scored == [2, 2, 1]  # two iterations of both objects, then the one competing init
+    assert out.ok.all()
+    # the object whose init competed keeps it (a wall fits no better turned); the other turned
+    assert _angle(out.R[0], R) < 0.1 and round(_angle(out.R[1], R)) == 8
+
+
 def test_the_gate_at_the_instance_level() -> None:
     obs, R, t, _, _ = _object()
     model_points = (bundled_prior("camera") * np.array([0.12, 0.09, 0.1])).astype(np.float64)

@@ -255,3 +255,31 @@ def test_resolve_prior_category_names(fake_bundle):
         resolve_prior("teapot", 1024)
     with pytest.raises(ValueError, match="empty"):
         resolve_prior([], 1024)
+
+
+def test_named_priors_are_resampled_once_per_bundle(fake_bundle, monkeypatch) -> None:
+    calls: list[int] = []
+    real = priors_mod._resample
+
+    def counting(points, n, rng):
+        calls.append(n)
+        return real(points, n, rng)
+
+    monkeypatch.setattr(priors_mod, "_resample", counting)
+    a = resolve_prior(["mug", "can", "mug"], 128, seed=3)
+    b = resolve_prior(["can", "mug"], 128, seed=3)
+    assert len(calls) == 2  # one per (category, n, seed), not one per object and call
+    np.testing.assert_array_equal(a[0], a[2])
+    np.testing.assert_array_equal(a[1], b[0])
+    # the same points as the arrays themselves give, and fresh (writable) output
+    np.testing.assert_array_equal(
+        a, resolve_prior(np.stack([fake_bundle[c] for c in ("mug", "can", "mug")]), 128, 3)
+    )
+    a[:] = 0
+    assert np.abs(resolve_prior("mug", 128, seed=3)).max() > 0
+    # another bundle (a new installation, a test's fake) is not served from the cache
+    other = {c: v[::-1].copy() for c, v in fake_bundle.items()}
+    monkeypatch.setattr(priors_mod, "_bundled", lambda: other)
+    np.testing.assert_array_equal(
+        resolve_prior("mug", 128, seed=3)[0], real(other["mug"], 128, np.random.default_rng(3))
+    )

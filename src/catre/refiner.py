@@ -174,6 +174,12 @@ class FrameRefiner(abc.ABC):
     ) -> RefineResult:
         """Refine one object ``(N, 3)`` or a batch ``(B, N, 3)`` (see :meth:`Refiner.refine`)."""
 
+    def _refine_call(self, points: np.ndarray, prior: np.ndarray, R: np.ndarray, t: np.ndarray,
+                     s: np.ndarray | None, iters: int, gate_init: np.ndarray) -> RefineResult:  # fmt: skip
+        """:meth:`refine` with a per-object ``gate_init (B,)`` for this call only (no attribute is
+        changed, so one refiner can serve several threads). Methods without a fit gate ignore it."""
+        return self.refine(points, prior, R, t, s, iters=iters)
+
     def check_level(self, prior: Any, s: Any) -> None:
         """Refuse a prior or size that does not fit the refiner's level (category / instance)."""
         names = isinstance(prior, str) or (
@@ -357,18 +363,12 @@ class FrameRefiner(abc.ABC):
         fit = np.full(B, np.nan)
         gated = np.broadcast_to(np.asarray(self.gate_init if gate_init is None else gate_init, bool), (B,))
         if len(idx):
-            kept = self.gate_init
-            try:  # the gate reads the attribute; the per-object choice holds for this call only
-                if recrop and iters > 1:  # no fit gate with recrop (each iteration sees another cloud)
-                    self.gate_init = False
-                    out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx],
-                                                 s0[idx], idx, iters)  # fmt: skip
-                else:
-                    s_in = None if self.instance else s0[idx]
-                    self.gate_init = gated[idx]  # type: ignore[assignment]
-                    out = self.refine(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters=iters)
-            finally:
-                self.gate_init = kept
+            if recrop and iters > 1:  # no init in the gate with recrop (each iteration sees another cloud)
+                out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx],
+                                             s0[idx], idx, iters)  # fmt: skip
+            else:
+                s_in = None if self.instance else s0[idx]
+                out = self._refine_call(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters, gated[idx])
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -405,8 +405,9 @@ class FrameRefiner(abc.ABC):
         """One iteration at a time, the cloud re-sampled in the ball around each new estimate
         (an object whose new ball holds no point keeps its previous cloud)."""
         history = []
+        no_init = np.zeros(len(points), bool)
         for k in range(iters):
-            out = self.refine(points, pri, R, t, None if self.instance else s, iters=1)
+            out = self._refine_call(points, pri, R, t, None if self.instance else s, 1, no_init)
             R, t, s = (np.asarray(x, np.float64) for x in (out.R, out.t, out.s))
             history.append((out.R, out.t, out.s))
             if k + 1 < iters and np.all(np.isfinite(t)) and np.all(np.isfinite(s) & (s > 0)):
@@ -607,10 +608,17 @@ class Refiner(FrameRefiner):
                 raises) and the result's ``s`` is the model's box.
             iters: iterations (default: the model's, 4).
         """
+        return self._refine_call(points, prior, R, t, s, self.resolve_iters(iters), None)
+
+    def _refine_call(self, points: Any, prior: Any, R: Any, t: Any, s: Any, iters: int,
+                     gate_init: Any) -> RefineResult:  # fmt: skip
+        """:meth:`refine` with ``gate_init`` (None: :attr:`gate_init`; a bool or ``(B,)``) for this
+        call only."""
         iters = self.resolve_iters(iters)
         self.check_level(prior, s)
+        gate_init = self.gate_init if gate_init is None else gate_init
         if self.instance:
-            return self._refine_instance(points, prior, R, t, iters)
+            return self._refine_instance(points, prior, R, t, iters, gate_init)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
@@ -619,7 +627,11 @@ class Refiner(FrameRefiner):
         hist_R, hist_t, hist_s = self._run(obs, pri, R0, t0, s0, iters)
         fits = self._fits(lambda k: fit_score(obs, pri, hist_R[k], hist_t[k], hist_s[k]), iters)
         hist_R, hist_t, hist_s, fit = self._gate(
-            fits, (hist_R, hist_t, hist_s), (R0, t0, s0), lambda: fit_score(obs, pri, R0, t0, s0)
+            fits,
+            (hist_R, hist_t, hist_s),
+            (R0, t0, s0),
+            lambda b: fit_score(obs[b], pri[b], R0[b], t0[b], s0[b]),
+            gate_init,
         )
 
         if single:
@@ -630,7 +642,7 @@ class Refiner(FrameRefiner):
         return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit)
 
     def _refine_instance(self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike,
-                         iters: int) -> RefineResult:  # fmt: skip
+                         iters: int, gate_init: Any) -> RefineResult:  # fmt: skip
         """Instance level: pose the model's box centre, run the network, move back to the origin."""
         obs, models, centre, size, R0, t_box, single = self._instance_inputs(points, model_points, R, t)
         cfg = self.config
@@ -643,8 +655,9 @@ class Refiner(FrameRefiner):
                          for m, c in zip(models, centre, strict=True)]) / size[:, None]  # fmt: skip
         fits = self._fits(lambda k: fit_score(obs, surf, hist_R[k], hist_t[k], size), iters)
         hist_R, hist_t, _, fit = self._gate(
-            fits, (hist_R, hist_t, hist_s), (R0, t_box, size), lambda: fit_score(obs, surf, R0, t_box, size)
-        )
+            fits, (hist_R, hist_t, hist_s), (R0, t_box, size),
+            lambda b: fit_score(obs[b], surf[b], R0[b], t_box[b], size[b]), gate_init,
+        )  # fmt: skip
         hist_t -= np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
         s_out = size.astype(np.float32)
         if single:
@@ -659,15 +672,15 @@ class Refiner(FrameRefiner):
         return np.stack([score(k) for k in (range(iters) if self.fit_gate else [iters - 1])])
 
     def _gate(self, fits: np.ndarray, hist: tuple[np.ndarray, ...], init: tuple[np.ndarray, ...],
-              init_fit: Any) -> tuple[np.ndarray, ...]:  # fmt: skip
+              init_fit: Any, gate_init: Any) -> tuple[np.ndarray, ...]:  # fmt: skip
         """The per-iteration estimates kept by the fit gate (:attr:`fit_gate`) and the kept
         estimates' fit ``(B,)``: ``fits (K, B)`` (K = 1 without the gate), ``hist`` arrays
-        ``(iters, B, ...)``, ``init`` their ``(B, ...)`` starting values and ``init_fit()`` its
-        ``(B,)`` fit (called for :attr:`gate_init` only) -> the ``hist`` arrays, then the fit.
-        Ties keep the earlier estimate; a NaN fit (no points, a non-finite pose) never replaces a
-        kept one."""
+        ``(iters, B, ...)``, ``init`` their ``(B, ...)`` starting values, ``init_fit(sel)`` the fit
+        of the inits ``sel`` (integer indices; called for the objects whose init competes,
+        ``gate_init``: a bool or ``(B,)``) -> the ``hist`` arrays, then the fit. Ties keep the
+        earlier estimate; a NaN fit (no points, a non-finite pose) never replaces a kept one."""
         B = fits.shape[1]
-        gated = np.broadcast_to(np.asarray(self.gate_init, bool), (B,)) & self.fit_gate
+        gated = np.broadcast_to(np.asarray(gate_init, bool), (B,)) & self.fit_gate
         # an object none of whose iterations has a fit (diverged) is not rescued by its init:
         # its last pose stays, and refine_frame reports the divergence
         gated = gated & np.isfinite(fits).any(axis=0)
@@ -675,7 +688,10 @@ class Refiner(FrameRefiner):
             return (*hist, fits[0])
         with_init = bool(gated.any())
         if with_init:  # the init as iteration 0, dropped again below
-            fits = np.concatenate([np.asarray(init_fit(), np.float64).reshape(1, B), fits])
+            sel = np.flatnonzero(gated)
+            first = np.full((1, B), np.nan)  # objects without the init in the gate take iteration 1
+            first[0, sel] = np.asarray(init_fit(sel), np.float64).reshape(-1)
+            fits = np.concatenate([first, fits])
             hist = tuple(
                 np.concatenate([np.asarray(x, h.dtype)[None], h]) for h, x in zip(hist, init, strict=True)
             )

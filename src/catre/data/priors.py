@@ -243,6 +243,24 @@ def _resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarra
     return sample_points(points, n, rng)
 
 
+_RESAMPLED: dict[tuple[str, int, int], tuple[dict[str, np.ndarray], np.ndarray]] = {}
+
+
+def _bundled_resampled(category: str, n: int, seed: int) -> np.ndarray:
+    """The bundled prior of ``category`` resampled to ``n`` points (read-only), computed once per
+    bundle: the refiner asks for the same few shapes at every call."""
+    data, key = _bundled(), (category, n, seed)
+    hit = _RESAMPLED.get(key)
+    if hit is not None and hit[0] is data:
+        return hit[1]
+    out = _resample(bundled_prior(category), n, np.random.default_rng(seed)).astype(np.float32)
+    out.setflags(write=False)
+    if len(_RESAMPLED) >= 256:
+        _RESAMPLED.clear()
+    _RESAMPLED[key] = (data, out)
+    return out
+
+
 def resolve_prior(prior: np.ndarray | str | Sequence[str], n_points: int, seed: int = 0) -> np.ndarray:
     """Turn a prior specification into a batch of exactly ``n_points`` points each.
 
@@ -260,8 +278,10 @@ def resolve_prior(prior: np.ndarray | str | Sequence[str], n_points: int, seed: 
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     if isinstance(prior, str):
-        items = [bundled_prior(prior)]
-    elif (
+        if prior not in _categories():
+            raise ValueError(f"unknown category {prior!r}; expected one of {_categories()}")
+        prior = [prior]
+    if (
         isinstance(prior, Sequence)
         and not isinstance(prior, np.ndarray)
         and all(isinstance(x, str) for x in prior)
@@ -272,8 +292,8 @@ def resolve_prior(prior: np.ndarray | str | Sequence[str], n_points: int, seed: 
         unknown = sorted({x for x in prior if x not in cats})
         if unknown:
             raise ValueError(f"prior: unknown categories {unknown!r}; expected names from {cats}")
-        cache = {c: bundled_prior(c) for c in dict.fromkeys(prior)}
-        items = [cache[c] for c in prior]
+        # the same generator per item as below, so a name gives the points its array would
+        return np.stack([_bundled_resampled(c, int(n_points), int(seed)) for c in prior])
     else:
         a = np.asarray(prior)
         if a.ndim == 2:
