@@ -81,3 +81,36 @@ def test_gradients_flow_to_the_estimate_only():
     total_loss(terms).backward()
     for g in (d6.grad, t_est.grad):
         assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_train_step_without_the_symmetric_loss_asks_for_the_rotation_about_the_axis():
+    """optim.symmetric_loss=false: a symmetric object turned about its axis is scored as a plain
+    one (category and instance level); with the default the turn costs nothing."""
+    import numpy as np
+
+    from _refine_helpers import identity_model
+    from catre.geometry.symmetry import y_symmetry_rotations
+    from catre.train.trainer import TrainStep
+
+    R, t, s, _ = _batch(B=1)
+    init = R @ _ry(math.radians(30))  # the identity network keeps the init, 30° about y off (a 5° step)
+    for config in ("catre_256", "catre_instance_256"):
+        net = identity_model(config)
+        n = net.config.n_prior
+        prior = (torch.rand(1, n, 3, generator=torch.Generator().manual_seed(1)) - 0.5) * (
+            0.1 if net.config.instance else 1
+        )
+        batch = {
+            "points": torch.randn(1, net.config.n_obs, 3) * 0.05 + t[:, None],
+            "prior": prior, "R_init": init, "t_init": t, "size_init": s, "R": R, "t": t, "size": s,
+            "symmetric": torch.tensor([True]), "model_points": prior,
+            "sym_R": torch.from_numpy(y_symmetry_rotations(72)).float()[None], "sym_t": torch.zeros(1, 72, 3),
+        }  # fmt: skip
+        with torch.no_grad():
+            _, sym = TrainStep(net, LossWeights())(batch, iters=1)
+            _, plain = TrainStep(net, LossWeights(), symmetric_loss=False)(batch, iters=1)
+        rot_sym = sum(float(v) for k, v in sym["terms"].items() if k.startswith(("loss_rot", "loss_pm")))
+        rot_plain = sum(float(v) for k, v in plain["terms"].items() if k.startswith(("loss_rot", "loss_pm")))
+        assert rot_sym < 1e-3, config
+        assert rot_plain > 0.05, config
+        assert np.isfinite(rot_plain)

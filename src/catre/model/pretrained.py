@@ -33,11 +33,12 @@ REGISTRY: dict[str, PretrainedEntry] = {
     "catre_instance": PretrainedEntry(
         name="catre_instance",
         filename="catre_instance_256.pt",
-        sha256="089a11f5d29bd2adc25830d01e706f2ea1e372dcd0c57c6968ae6e251c6f05f7",
+        sha256="da59fb132be687546c1aa8670ed9e05da4508230393130f109435bca06075315",
         description="catre_instance_256 (instance level: N_o = 256, 128 FPS model points as the prior, "
         "no size): the category-level release's encoder and Rot-Head fine-tuned 1800 + 1600 steps on "
         "the training objects' own models with detector-like masks and PoseCNN-like init errors "
-        "(configs/synth_cpu_instance.yaml); fp16 storage",
+        "(configs/synth_cpu_instance.yaml), then 800 steps with optim.symmetric_loss=false "
+        "(MODEL_CARD.md); fp16 storage",
     ),
 }
 DEFAULT: str | None = "catre_synth_256"

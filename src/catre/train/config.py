@@ -111,6 +111,10 @@ class OptimSection:
     loss_weights: dict[str, float] = field(
         default_factory=lambda: {"pm": 1.0, "rot": 1.0, "trans": 1.0, "size": 1.0}
     )
+    #: False: every object is scored by the non-symmetric loss, so the rotation about a symmetry
+    #: axis is asked for too; a network that cannot see it learns to leave it as it is (the
+    #: unseen-category study, MODEL_CARD.md "Instance level")
+    symmetric_loss: bool = True
 
 
 @dataclass

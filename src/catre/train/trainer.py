@@ -83,22 +83,31 @@ def _barrier(d: Dist) -> None:
 class TrainStep(nn.Module):
     """All iterations of one batch and their summed loss, in one ``forward`` (one DDP call)."""
 
-    def __init__(self, net: CATRE, weights: LossWeights) -> None:
+    def __init__(self, net: CATRE, weights: LossWeights, symmetric_loss: bool = True) -> None:
         super().__init__()
         self.net = net
         self.weights = weights
+        self.symmetric_loss = symmetric_loss
 
     def forward(self, batch: dict[str, torch.Tensor], iters: int) -> tuple[torch.Tensor, dict[str, Any]]:
         pose = Pose(batch["R_init"], batch["t_init"], batch["size_init"])
         poses = self.net.iterate(batch["points"], batch["prior"], pose, iters=iters, detach=True)
         terms: dict[str, torch.Tensor] = {}
+        symmetric, sym_R, sym_t = batch["symmetric"], batch.get("sym_R"), batch.get("sym_t")
+        if not self.symmetric_loss:  # every object non-symmetric: the identity is the only candidate
+            symmetric = torch.zeros_like(symmetric)
+            if sym_R is not None and sym_t is not None:
+                sym_R, sym_t = (
+                    torch.eye(3).to(sym_R).expand(len(sym_R), 1, 3, 3),
+                    torch.zeros_like(sym_t[:, :1]),
+                )
         for p in poses:
             if self.net.config.instance:
-                it = instance_losses(p.R, p.t, batch["R"], batch["t"], batch["model_points"], batch["sym_R"],
-                                     batch["sym_t"], self.weights)  # fmt: skip
+                it = instance_losses(p.R, p.t, batch["R"], batch["t"], batch["model_points"], sym_R, sym_t,
+                                     self.weights)  # fmt: skip
             else:
-                it = catre_losses(*p, batch["R"], batch["t"], batch["size"], batch["prior"],
-                                  batch["symmetric"], self.weights)  # fmt: skip
+                it = catre_losses(*p, batch["R"], batch["t"], batch["size"], batch["prior"], symmetric,
+                                  self.weights)  # fmt: skip
             for k, v in it.items():
                 terms[k] = terms.get(k, 0.0) + v
         return total_loss(terms), {"terms": terms, "poses": poses}
@@ -328,7 +337,7 @@ class Trainer:
             val_loader = DataLoader(val_ds, batch_size=32, shuffle=False, num_workers=cfg.data.workers,
                                     collate_fn=collate)  # fmt: skip
 
-        step_module = TrainStep(net, LossWeights(**o.loss_weights))
+        step_module = TrainStep(net, LossWeights(**o.loss_weights), symmetric_loss=o.symmetric_loss)
         runner: nn.Module = step_module
         if d.world > 1:
             runner = nn.parallel.DistributedDataParallel(
