@@ -3,13 +3,15 @@
 far each iteration walks away (MODEL_CARD.md, "Iterations").
 
     python scripts/fixed_point_probe.py [--data data/synth/val] [--frames 40] [--ckpt PT]
-        [--iters 4] [--fit-gate] [--turn-deg D --axis {x,y,z}]
+        [--iters 4] [--fit-gate] [--turn-deg D --axis {x,y,z} [--turn-obs]]
 
 A refiner that has converged should leave a correct pose where it is (up to its noise floor); one
 that keeps moving accumulates the walk in tracking, where each estimate is the next init, and
 loses accuracy with more iterations. Exact masks, the model's own N_o points, the dataset's
 ground-truth sizes. ``--turn-deg D`` starts each object D degrees off about one axis of its own
-frame instead (MODEL_CARD.md, "Rotation about the up axis"). Prints, per category, the mean
+frame instead (MODEL_CARD.md, "Rotation about the up axis"); with ``--turn-obs`` the init stays at
+the truth and the observed cloud is turned (rigidly, about the same axis through the object's
+centre), the truth with it. Prints, per category, the mean
 rotation error (degrees; symmetric classes about their axis) and translation error (cm) after each
 iteration.
 """
@@ -48,6 +50,11 @@ def main() -> None:
     ap.add_argument(
         "--axis", choices=("x", "y", "z"), default="y", help="the axis of --turn-deg (y: up, the yaw)"
     )
+    ap.add_argument(
+        "--turn-obs",
+        action="store_true",
+        help="turn the observed cloud (and the truth with it) instead of the init",
+    )
     ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args()
     model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
@@ -64,18 +71,29 @@ def main() -> None:
         masks = np.stack([f.mask == o.inst_id for o in f.objects])
         signs = (-1.0) ** np.arange(len(f.objects))  # alternating per object
         turns = axis_angle_to_matrix(args.axis, np.radians(args.turn_deg) * signs)
-        R = np.stack([o.R for o in f.objects]) @ turns
+        R_gt = np.stack([o.R for o in f.objects])
         t = np.stack([o.t for o in f.objects])
         s = np.stack([o.size for o in f.objects])
         cats = [o.category for o in f.objects]
-        res = ref.refine_frame(f.depth, f.intrinsics, masks, cats, R, t, s, iters=args.iters)
+        if args.turn_obs:  # the clouds refine_frame samples at the truth, turned; the init stays
+            res = ref.refine_frame(f.depth, f.intrinsics, masks, cats, R_gt, t, s, iters=1)
+            R_cam = R_gt @ turns @ R_gt.transpose(0, 2, 1)  # about the object's axis, camera frame
+            pts = np.einsum("bij,bnj->bni", R_cam, res.points - t[:, None]) + t[:, None]
+            ok = res.ok
+            out = ref.refine(pts[ok], [c for c, g in zip(cats, ok, strict=True) if g], R_gt[ok], t[ok], s[ok],
+                             iters=args.iters)  # fmt: skip
+            history, row = out.history, np.cumsum(ok) - 1  # object i is row[i] of the refined batch
+            truth = R_cam @ R_gt
+        else:
+            res = ref.refine_frame(f.depth, f.intrinsics, masks, cats, R_gt @ turns, t, s, iters=args.iters)
+            ok, history, truth, row = res.ok, res.history, R_gt, np.arange(len(cats))
         for i, o in enumerate(f.objects):
-            if not res.ok[i]:
+            if not ok[i]:
                 continue
             sym = is_symmetric(o.category, o.handle_visible)
-            for k, (Rk, tk, _) in enumerate(res.history):
-                rot[o.category][k].append(rotation_error_deg(Rk[i], o.R, sym))
-                trans[o.category][k].append(translation_error_cm(tk[i], o.t))
+            for k, (Rk, tk, _) in enumerate(history):
+                rot[o.category][k].append(rotation_error_deg(Rk[row[i]], truth[i], sym))
+                trans[o.category][k].append(translation_error_cm(tk[row[i]], o.t))
     table = {
         c: {
             "n": len(rot[c][0]),
@@ -85,7 +103,8 @@ def main() -> None:
         for c in sorted(rot)
     }
     its = " ".join(f"it{k + 1}" for k in range(args.iters))
-    start = f"{args.turn_deg:g} deg about its {args.axis} axis from" if args.turn_deg else "at"
+    what = "observed cloud" if args.turn_obs else "init"
+    start = f"{args.turn_deg:g} deg ({what}) about its {args.axis} axis from" if args.turn_deg else "at"
     print(f"started {start} the ground truth ({len(frames)} frames of {args.data}); mean error after {its}")
     print("| category | n | rotation (deg) | translation (cm) |\n|---|---|---|---|")
     for c, row in table.items():
@@ -93,7 +112,12 @@ def main() -> None:
         t_ = ", ".join(f"{v:.2f}" for v in row["trans_cm"])
         print(f"| {c} | {row['n']} | {r} | {t_} |")
     if args.json:
-        start = {"turn_deg": args.turn_deg, "axis": args.axis, "ckpt": args.ckpt or "shipped"}
+        start = {
+            "turn_deg": args.turn_deg,
+            "axis": args.axis,
+            "turn_obs": args.turn_obs,
+            "ckpt": args.ckpt or "shipped",
+        }
         Path(args.json).write_text(json.dumps({**start, "categories": table}, indent=1))
 
 
