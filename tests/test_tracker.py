@@ -63,7 +63,7 @@ def test_sequence_is_consecutive_and_smooth(sequence: Path) -> None:
 
 def test_tracker_carries_state_over_several_objects(sequence: Path) -> None:
     frames = _frames(sequence, 2)
-    tr = Tracker(catre.Refiner(identity_model()), iters=1)
+    tr = Tracker(catre.Refiner(identity_model()), iters=1, motion="none")  # the paper's protocol
     f0 = frames[0]
     masks = {o.inst_id: f0.mask == o.inst_id for o in f0.objects}
     cats = {o.inst_id: o.category for o in f0.objects}
@@ -155,6 +155,7 @@ def test_track_cli(sequence: Path, tmp_path: Path, capsys) -> None:
     m = json.loads((out / "tracking_metrics.json").read_text())
     assert {"miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "per_class", "hz"} <= set(m)
     assert m["fit_gate"] is True and m["gate_init"] is True  # the tracker's defaults, recorded
+    assert m["motion"] == "camera" and 0 <= m["predicted_updates"] <= m["n_frames"]
 
 
 # ----------------------------------------------------------------------------- eval tracking, --init

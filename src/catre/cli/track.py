@@ -47,6 +47,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--min-points", type=int, default=32, help="fewer observed points: the object is lost")
     p.add_argument(
+        "--motion",
+        choices=("camera", "none"),
+        default="camera",
+        help="camera (default): move each tracked pose by the camera's motion between frames (the "
+        "depth images registered) before refining it, except objects whose depth did not follow it; "
+        "none: refine the previous estimate as it is (the paper's protocol)",
+    )
+    p.add_argument(
         "--precision",
         choices=("fp32", "bf16"),
         default="fp32",
@@ -80,11 +88,13 @@ def run(args: argparse.Namespace) -> int:
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
                           progress=not args.no_progress, overwrite=args.overwrite,
-                          gate_init=args.gate_init)  # fmt: skip
+                          gate_init=args.gate_init, motion=args.motion)  # fmt: skip
     print(
         f"tracked {rep.sequences} sequence(s), {rep.frames} frames, {rep.updates} object updates "
         f"({rep.reinits} (re-)initialisations, {rep.lost} lost) -> {rep.out}"
     )
+    if args.motion == "camera":
+        print(f"{rep.predicted} of the tracked updates started from the pose moved by the camera's motion")
     for title, items in (
         (f"skipped {len(rep.broken)} broken frame(s):", [f"{k}: {v}" for k, v in rep.broken.items()]),
         (

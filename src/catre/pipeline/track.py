@@ -101,7 +101,7 @@ class TrackRunReport:
         broken: ``{frame id: why}`` skipped frames; init_not_in_data: frames of ``init`` that
         ``data`` lacks; unmatched: init entries given to no object; untracked: per scene the
         objects never initialised; no_init_updates: object-frames that needed an init the file
-        does not give.
+        does not give; predicted: tracked updates whose init was moved by the camera's motion.
     """
 
     out: Path
@@ -118,6 +118,7 @@ class TrackRunReport:
     unmatched: list[str] = field(default_factory=list)
     untracked: dict[str, list[int]] = field(default_factory=dict)
     no_init_updates: int = 0
+    predicted: int = 0
     vis: list[Path] = field(default_factory=list)
 
     @property
@@ -146,6 +147,7 @@ def track_sequences(
     progress: bool = True,
     overwrite: bool = False,
     gate_init: bool = True,
+    motion: Literal["camera", "none"] = "camera",
 ) -> TrackRunReport:
     """Track every labelled object of the sequences under ``data`` (module doc).
 
@@ -160,6 +162,8 @@ def track_sequences(
         overwrite: replace the results already in ``out`` (otherwise refused).
         gate_init: :class:`catre.Tracker`'s ``gate_init`` (the previous estimate competes in the
             fit gate).
+        motion: :class:`catre.Tracker`'s ``motion`` (``"camera"``: the previous estimate is moved
+            by the camera's motion before it is refined; ``"none"``).
 
     Raises:
         FileNotFoundError / ValueError: no frames, an unreadable init file, or an init file
@@ -196,10 +200,18 @@ def track_sequences(
     prepare_output_dir(rep.out, overwrite)
 
     written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
-    Tracker(refiner, iters, min_points=min_points, max_step=max_step)  # bad arguments fail before any work
+    # bad arguments fail before any work
+    Tracker(refiner, iters, min_points=min_points, max_step=max_step, motion=motion)
     bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
     for scene, fids in seqs.items():
-        tracker = Tracker(refiner, iters, min_points=min_points, max_step=max_step, gate_init=gate_init)
+        tracker = Tracker(
+            refiner,
+            iters,
+            min_points=min_points,
+            max_step=max_step,
+            gate_init=gate_init,
+            motion=motion,
+        )
         seen: set[int] = set()
         started: set[int] = set()
         for fid in fids:
@@ -249,6 +261,7 @@ def track_sequences(
             rep.updates += len(u_have)
             rep.reinits += sum(u.reinit for u in u_have)
             rep.lost += sum(u.status == "lost" for u in u_have)
+            rep.predicted += sum(u.predicted for u in u_have)
             preds = [
                 ObjectAnnotation(
                     inst_id=j, category=o.category, class_id=o.class_id, R=u.R, t=u.t, size=u.s,
@@ -303,6 +316,8 @@ def track_sequences(
         "fit_gate": gates,
         "gate_init": bool(gate_init and gates),
         "recrop": bool(refiner.recrop),
+        "motion": motion,
+        "predicted_updates": rep.predicted,
     }
     atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
     return rep

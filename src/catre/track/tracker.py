@@ -11,6 +11,10 @@ object is (re-)initialised from a caller-supplied pose (``inits`` / ``initialize
   in one frame, changed its size by more than the factor ``max_size_change`` or gave a
   non-positive size).
 
+Before a tracked object is refined, its previous estimate is moved by the camera's motion between
+the two frames (``motion="camera"``, :mod:`catre.track.motion`: the previous depth image
+registered onto the current one), unless its own depth shows that it did not move with the scene.
+
 The tracking protocol of CAPTRA / CATRE starts every track from the ground truth perturbed with
 CAPTRA's jitter (:data:`CAPTRA_JITTER`, :func:`jitter_pose`). CAPTRA's values, from its tracking
 config (``configs/all_config/config_track.yml``, ``pose_perturb: {type: normal, r: 5.0, t: 0.03,
@@ -28,8 +32,11 @@ from typing import Literal
 import numpy as np
 
 from ..data.camera import Intrinsics
+from ..data.depth import as_mask, backproject_metres, depth_metres, intrinsics_params
+from ..geometry.registration import voxel_downsample
 from ..geometry.rotations import perturb_rotation
 from ..refiner import Refiner
+from .motion import OBJECT_VOXEL, CameraMotion, MotionEstimate, object_follows
 
 __all__ = [
     "CAPTRA_JITTER",
@@ -42,6 +49,8 @@ __all__ = [
 
 PoseTuple = tuple[np.ndarray, np.ndarray, np.ndarray]
 Status = Literal["tracked", "initialized", "lost", "no_init"]
+Motion = Literal["camera", "none"]
+MOTIONS: tuple[str, ...] = ("camera", "none")
 
 
 @dataclass(frozen=True)
@@ -93,7 +102,8 @@ def jitter_pose(
 @dataclass
 class TrackState:
     """What the tracker knows about one object: its category, its latest pose (``R (3, 3)``,
-    ``t (3,)``, ``s (3,)``), the frame of that pose and whether it was lost there."""
+    ``t (3,)``, ``s (3,)``), the frame of that pose, whether it was lost there and its depth
+    points in that frame (``(N, 3)``, voxel-down-sampled; for :func:`catre.track.motion.object_follows`)."""
 
     category: str
     R: np.ndarray
@@ -103,6 +113,7 @@ class TrackState:
     lost: bool = False
     n_updates: int = 0
     n_inits: int = 0
+    points: np.ndarray | None = None
 
 
 @dataclass
@@ -119,6 +130,7 @@ class TrackUpdate:
         history: per-iteration ``(R, t, s)`` (empty unless refined).
         message: why the object was lost / re-initialised, else None.
         reinit: this frame started from a supplied init.
+        predicted: the init is the previous estimate moved by the camera's motion.
     """
 
     status: Status
@@ -129,6 +141,7 @@ class TrackUpdate:
     history: list[PoseTuple] = field(default_factory=list)
     message: str | None = None
     reinit: bool = False
+    predicted: bool = False
 
     @property
     def ok(self) -> bool:
@@ -159,6 +172,9 @@ class Tracker:
             the frame better, so a network that does not stop at the truth does not drift. Not
             for (re-)initialised objects (a supplied init is refined as in single-shot use), not
             with the refiner's ``recrop``; needs its fit gate; other refiners ignore it.
+        motion: ``"camera"`` moves each tracked object's previous estimate by the camera's motion
+            since the previous frame before refining it (:mod:`catre.track.motion`); ``"none"``
+            refines the previous estimate as it is (CATRE's tracking protocol).
     """
 
     def __init__(
@@ -170,6 +186,7 @@ class Tracker:
         max_size_change: float = 1.5,
         initializer: Callable[[Hashable], PoseTuple | None] | None = None,
         gate_init: bool = True,
+        motion: Motion = "camera",
     ) -> None:
         if min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {min_points}")
@@ -177,6 +194,8 @@ class Tracker:
             raise ValueError(f"max_step must be positive, got {max_step}")
         if not max_size_change > 1:
             raise ValueError(f"max_size_change must be > 1, got {max_size_change}")
+        if motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
         self.refiner = refiner
         self.iters = iters
         self.min_points = int(min_points)
@@ -184,12 +203,18 @@ class Tracker:
         self.max_size_change = float(max_size_change)
         self.initializer = initializer
         self.gate_init = bool(gate_init)
+        self.motion = motion
+        self.camera = CameraMotion() if motion == "camera" else None
         self.states: dict[Hashable, TrackState] = {}
+        self.last_motion: MotionEstimate | None = None
 
     def reset(self, key: Hashable | None = None) -> None:
-        """Forget one object (or all with ``key=None``); it is re-initialised when seen again."""
+        """Forget one object (or all with ``key=None``, and the previous frame's depth); it is
+        re-initialised when seen again."""
         if key is None:
             self.states.clear()
+            if self.camera is not None:
+                self.camera.reset()
         else:
             self.states.pop(key, None)
 
@@ -234,12 +259,29 @@ class Tracker:
         cats: list[str] = []
         poses: list[PoseTuple] = []
         why: list[str | None] = []
+        moved: list[bool] = []
+        seen: dict[Hashable, np.ndarray] = {}
+        motion = None
+        if self.camera is not None:
+            z = depth_metres(depth, depth_scale)
+            intr = intrinsics_params(K)
+            # every object's depth now, for the motion check of this frame and the next (every
+            # pixel: with every 2nd, 9 % fewer static objects passed the check on seq_val)
+            seen = {k: backproject_metres(z, intr, as_mask(masks[k], z.shape))[0] for k in masks}
+            motion = self.camera.update(frame, z, K)
+        self.last_motion = motion
         for key in masks:
             reason = self.needs_init(key, frame)
+            follows = False
             if reason is None:
                 st = self.states[key]
                 pose: PoseTuple | None = (st.R, st.t, st.s)
                 cat = st.category
+                if motion is not None and motion.ok and st.points is not None:
+                    follows = object_follows(st.points, seen[key], motion.T)
+                if follows:
+                    Rm, tm = motion.T[:3, :3], motion.T[:3, 3]  # type: ignore[union-attr]
+                    pose = (Rm @ st.R, Rm @ st.t + tm, st.s)
             else:
                 pose = inits.get(key) if inits is not None else None
                 if pose is None and self.initializer is not None:
@@ -256,6 +298,7 @@ class Tracker:
             cats.append(cat)
             poses.append(tuple(np.asarray(v, dtype=np.float64) for v in pose))  # type: ignore[arg-type]
             why.append(reason)
+            moved.append(follows)
         if not keys:
             return out
 
@@ -295,12 +338,13 @@ class Tracker:
                 status = "initialized" if why[i] is not None else "tracked"
             st = self.states.get(key)
             n_up, n_init = (st.n_updates, st.n_inits) if st is not None else (0, 0)
+            pts = voxel_downsample(seen[key], OBJECT_VOXEL) if key in seen else None
             self.states[key] = TrackState(
-                cats[i], R, t, s, frame, lost, n_up + 1, n_init + (why[i] is not None)
+                cats[i], R, t, s, frame, lost, n_up + 1, n_init + (why[i] is not None), pts
             )
             hist = [] if lost else [(h[0][i], h[1][i], h[2][i]) for h in res.history]
             note = message if lost else why[i]
-            out[key] = TrackUpdate(status, R, t, s, init, hist, note, why[i] is not None)
+            out[key] = TrackUpdate(status, R, t, s, init, hist, note, why[i] is not None, moved[i])
         return out
 
     def poses(self) -> dict[Hashable, PoseTuple]:
