@@ -30,8 +30,9 @@ __all__ = ["CameraMotion", "MotionEstimate", "object_follows", "scene_cloud", "s
 
 #: The previous frame is registered as a cloud of one point per 1 cm voxel (about ten thousand
 #: points for a table-top view) onto the current frame's every 4th pixel. A coarser cloud keeps
-#: too few points on the objects, which pin down the motion along the table (measured on the
-#: synthetic sequences: 0.02-0.11 deg per frame missed with 1 cm, 0.04-0.45 deg with 1.5 cm). The
+#: fewer points on the objects, which pin down the motion along the table (measured on the
+#: synthetic sequences, mean error per frame and scene: 0.02-0.38 deg with 1 cm, 0.04-0.45 deg
+#: with 1.5 cm, for a true turn of about 0.5 deg). The
 #: current frame is not voxelised: two clouds averaged on the same camera-fixed grid look alike
 #: when left in place, which biases the registration towards no motion.
 SOURCE_VOXEL = 0.01
