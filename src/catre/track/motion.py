@@ -180,7 +180,8 @@ def object_follows(prev_points: np.ndarray, cur_points: np.ndarray, T: np.ndarra
     if len(prev_points) == 0 or len(cur_points) == 0:
         return False
     prev = np.asarray(prev_points, np.float64)
-    tree = cKDTree(np.asarray(cur_points, np.float64))
+    # an unbalanced tree builds twice as fast and answers the same exact nearest neighbours
+    tree = cKDTree(np.asarray(cur_points, np.float64), balanced_tree=False, compact_nodes=False)
     moved = np.median(tree.query(prev @ T[:3, :3].T + T[:3, 3])[0])
     still = np.median(tree.query(prev)[0])
     return bool(moved <= still)
