@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 from ..data.camera import Intrinsics
 from ..data.depth import depth_metres, intrinsics_params
 from ..geometry.registration import grid_normals, icp_projective, project_pairs, voxel_downsample
+from ..geometry.rotations import geodesic_angle
 
 __all__ = ["CameraMotion", "MotionEstimate", "object_follows", "scene_cloud", "scene_target"]
 
@@ -41,9 +42,8 @@ TARGET_STRIDE = 4
 OBJECT_VOXEL = 0.004
 
 
-def _grid(depth: np.ndarray, K: np.ndarray | Intrinsics, depth_scale: float, stride: int) -> np.ndarray:
-    z = depth_metres(depth, depth_scale)
-    fx, fy, cx, cy = intrinsics_params(K)
+def _grid(z: np.ndarray, intr: tuple[float, float, float, float], stride: int) -> np.ndarray:
+    fx, fy, cx, cy = intr
     v, u = np.mgrid[0 : z.shape[0] : stride, 0 : z.shape[1] : stride]
     zz = z[v, u]
     return np.stack([(u - cx) * zz / fx, (v - cy) * zz / fy, zz], axis=-1)
@@ -53,7 +53,11 @@ def scene_cloud(
     depth: np.ndarray, K: np.ndarray | Intrinsics, depth_scale: float = 1000.0, voxel: float = SOURCE_VOXEL
 ) -> np.ndarray:
     """The depth image as a voxel-down-sampled cloud (every 2nd pixel): ``(H, W)`` -> ``(M, 3)`` m."""
-    g = _grid(depth, K, depth_scale, 2)
+    return _scene_cloud(depth_metres(depth, depth_scale), intrinsics_params(K), voxel)
+
+
+def _scene_cloud(z: np.ndarray, intr: tuple[float, float, float, float], voxel: float) -> np.ndarray:
+    g = _grid(z, intr, 2)
     return voxel_downsample(g[g[..., 2] > 0], voxel)
 
 
@@ -62,7 +66,13 @@ def scene_target(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every ``stride``-th pixel of the depth image as an organised cloud: ``(H', W', 3)`` points,
     their ``(H', W', 3)`` normals and ``(H', W')`` bool where both exist (:func:`grid_normals`)."""
-    g = _grid(depth, K, depth_scale, stride)
+    return _scene_target(depth_metres(depth, depth_scale), intrinsics_params(K), stride)
+
+
+def _scene_target(
+    z: np.ndarray, intr: tuple[float, float, float, float], stride: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    g = _grid(z, intr, stride)
     n, ok = grid_normals(g)
     return g, n, ok
 
@@ -139,19 +149,19 @@ class CameraMotion:
         Returns:
             The :class:`MotionEstimate`, or None for the first frame (or after a gap).
         """
+        z, intr = depth_metres(depth, depth_scale), intrinsics_params(K)  # once for both clouds
         prev, consecutive = self._prev, self._prev_frame == int(frame) - 1
-        self._prev, self._prev_frame = scene_cloud(depth, K, depth_scale, self.voxel), int(frame)
+        self._prev, self._prev_frame = _scene_cloud(z, intr, self.voxel), int(frame)
         if prev is None or not consecutive:
             return None
-        grid, normals, valid = scene_target(depth, K, depth_scale)
+        grid, normals, valid = _scene_target(z, intr, TARGET_STRIDE)
         if valid.sum() < 100 or len(prev) < 100:
             return MotionEstimate(np.eye(4), 0.0, np.inf, False)
-        intr = intrinsics_params(K)
         fit = icp_projective(
             prev, grid, normals, valid, intr, TARGET_STRIDE, self.max_dists, max_iters=self.max_iters
         )
         T = fit.T
-        angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        angle = float(np.degrees(geodesic_angle(T[:3, :3], np.eye(3))))
         # trust is judged against every pixel with depth (far surfaces seen at a grazing angle
         # have no normal) at the coarse distance
         moved = prev @ T[:3, :3].T + T[:3, 3]

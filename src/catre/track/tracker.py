@@ -36,7 +36,7 @@ from ..data.depth import as_mask, backproject_metres, depth_metres, intrinsics_p
 from ..geometry.registration import voxel_downsample
 from ..geometry.rotations import perturb_rotation
 from ..refiner import Refiner
-from .motion import OBJECT_VOXEL, CameraMotion, MotionEstimate, object_follows
+from .motion import OBJECT_VOXEL, CameraMotion, object_follows
 
 __all__ = [
     "CAPTRA_JITTER",
@@ -206,7 +206,6 @@ class Tracker:
         self.motion = motion
         self.camera = CameraMotion() if motion == "camera" else None
         self.states: dict[Hashable, TrackState] = {}
-        self.last_motion: MotionEstimate | None = None
 
     def reset(self, key: Hashable | None = None) -> None:
         """Forget one object (or all with ``key=None``, and the previous frame's depth); it is
@@ -269,7 +268,6 @@ class Tracker:
             # pixel: with every 2nd, 9 % fewer static objects passed the check on seq_val)
             seen = {k: backproject_metres(z, intr, as_mask(masks[k], z.shape))[0] for k in masks}
             motion = self.camera.update(frame, z, K)
-        self.last_motion = motion
         for key in masks:
             reason = self.needs_init(key, frame)
             follows = False
