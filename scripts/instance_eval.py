@@ -2,7 +2,7 @@
 """Reproduce the instance-level tables of MODEL_CARD.md with one command.
 
     python scripts/instance_eval.py [--out runs/instance_eval] [--fps PT] [--box PT]
-        [--unseen CYL_PT BOX_PT] [--no-ar] [--no-icp]
+        [--unseen CYL_PT BOX_PT] [--no-ar] [--no-icp] [--fit-gate] [--draws K]
 
 Steps (the library calls behind ``catre synth --format bop``, ``catre perturb --format bop``,
 ``catre refine --format bop`` and ``catre eval bop --add``): a BOP-layout synthetic test split of
@@ -58,6 +58,9 @@ def main() -> None:
         action="store_true",
         help="add rows with the fit gate (catre.Refiner.fit_gate): FPS, box and the unseen-category models",
     )
+    ap.add_argument(
+        "--draws", type=int, default=1, help="add FPS-prior rows with the fit gate and K point draws"
+    )
     args = ap.parse_args()
     out = Path(args.out)
     root = out / "bop_synth"
@@ -107,6 +110,9 @@ def main() -> None:
         if args.fit_gate:
             runs.append((f"CATRE FPS prior (128 points), fit gate, {tag}", "catre", fps, "instance", masks,
                          {"fit_gate": True}))  # fmt: skip
+        if args.draws > 1:
+            runs.append((f"CATRE FPS prior (128 points), fit gate, {args.draws} draws, {tag}", "catre", fps,
+                         "instance", masks, {"fit_gate": True, "draws": args.draws}))  # fmt: skip
     if args.unseen_only:
         if not args.unseen:
             raise SystemExit("--unseen-only needs --unseen CYL_PT BOX_PT")

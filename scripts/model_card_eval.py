@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Reproduce the held-out table of MODEL_CARD.md with one command.
 
-    python scripts/model_card_eval.py [--out runs/model_card] [--ckpt PT | --official PTH]
+    python scripts/model_card_eval.py [--out runs/model_card] [--ckpt PT | --official PTH] [--draws K]
 
 Steps (the library calls behind ``catre synth``, ``catre perturb``, ``catre refine --method``):
 a held-out synthetic test set (procedural instances never seen in training: seed 777, no
@@ -11,7 +11,9 @@ the shipped (or given) weights, all through :func:`catre.pipeline.refine_dataset
 inputs (the same masks, the same sampled points, the same seeds), then the NOCS protocol on every
 result set and on every CATRE iteration (also with the fit gate, ``--fit-gate``), and CATRE once
 more with the support plane removed
-(``--remove-plane``). Writes OUT/model_card.md and OUT/model_card.json.
+(``--remove-plane``), all with one point draw per iteration, and the fit gate once more with
+``--draws K`` point draws per iteration (default 8, ``catre refine``'s default; 1 skips it).
+Writes OUT/model_card.md and OUT/model_card.json.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ def main() -> None:
     ap.add_argument(
         "--refine-only", action="store_true", help="reuse OUT's data, init and baselines, run CATRE only"
     )
+    ap.add_argument("--draws", type=int, default=8, help="the fit gate again with K point draws (default 8)")
     args = ap.parse_args()
     out = Path(args.out)
     model = (
@@ -75,16 +78,22 @@ def main() -> None:
             refine_dataset(data, init, path, make_refiner(method, model, **opts), overwrite=True)  # type: ignore[arg-type]
             timings[f"{name}_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    plain = make_refiner("catre", model, fit_gate=False)
+    plain = make_refiner("catre", model, fit_gate=False, draws=1)  # the paper's
     rep = refine_dataset(data, init, out / "catre", plain, overwrite=True)
     timings["catre_s"] = time.perf_counter() - tic
     timings["catre_objects_per_s"] = rep.objects_per_s
     # the support-plane ablation (catre refine --remove-plane)
-    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False)
+    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False, draws=1)
     refine_dataset(data, init, out / "catre_plane", plane, overwrite=True)
     # the fit gate (catre refine --fit-gate)
-    gate = make_refiner("catre", model, fit_gate=True)
+    gate = make_refiner("catre", model, fit_gate=True, draws=1)
     refine_dataset(data, init, out / "catre_gate", gate, overwrite=True)
+    if args.draws > 1:  # point draws (catre refine --draws K)
+        tic = time.perf_counter()
+        drawn = make_refiner("catre", model, fit_gate=True, draws=args.draws)
+        rep = refine_dataset(data, init, out / f"catre_gate_draws{args.draws}", drawn, overwrite=True)
+        timings[f"catre_gate_draws{args.draws}_s"] = time.perf_counter() - tic
+        timings[f"catre_gate_draws{args.draws}_objects_per_s"] = rep.objects_per_s
 
     table: dict[str, dict] = {}
     for name, (_, _, path) in rows.items():
@@ -95,6 +104,10 @@ def main() -> None:
     for k, r in enumerate(evaluate_iterations(read_raw_results(out / "catre_gate"))):
         if k:
             table[f"CATRE + fit gate, iteration {k}"] = r.summary()
+    if args.draws > 1:
+        for k, r in enumerate(evaluate_iterations(read_raw_results(out / f"catre_gate_draws{args.draws}"))):
+            if k:
+                table[f"CATRE + fit gate, {args.draws} draws, iteration {k}"] = r.summary()
     plane_rep = evaluate_nocs(read_raw_results(out / "catre_plane"))
     table["CATRE, no gate, plane removed (4 iterations)"] = plane_rep.summary()
     lines = ["| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]

@@ -13,8 +13,9 @@ object one of them), rendered with the depth-sensor model, and given SPD-profile
   pixels, holes, some truncation);
 - the leakage sweep: exact masks plus 0, 5, 10 and 20 % background (support-plane) pixels.
 
-On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE (also
-with the fit gate, the fit gate with the init competing, the re-crop and the plane removal) run
+On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE (one
+point draw per iteration: plain, with the fit gate, the fit gate with the init competing, the
+re-crop and the plane removal; and the fit gate with 8 point draws, ``catre refine``'s default) run
 through :func:`catre.pipeline.refine_dataset` on identical inputs (same masks, same sampled
 points, same seeds). Reported: the NOCS protocol for every method and every CATRE iteration,
 5°2cm / IoU75 / 2cm per class, and the relative size error per class before and after. Writes
@@ -147,16 +148,23 @@ def main() -> None:
         methods["ICP point-to-point, plane removed"] = (
             "icp", {"icp_method": "point", "remove_plane": True}, "icp_plane"
         )  # fmt: skip
-    methods["CATRE"] = ("catre", {"fit_gate": False}, "catre")
-    methods["CATRE, fit gate"] = ("catre", {"fit_gate": True}, "catre_gate")
-    methods["CATRE, fit gate with the init"] = (
-        "catre", {"fit_gate": True, "gate_init": True}, "catre_gate_init"
+    methods["CATRE"] = ("catre", {"fit_gate": False, "draws": 1}, "catre")
+    methods["CATRE, fit gate"] = ("catre", {"fit_gate": True, "draws": 1}, "catre_gate")
+    methods["CATRE, fit gate, 8 draws (catre refine's default)"] = (
+        "catre", {"fit_gate": True, "draws": 8}, "catre_draws8"
     )  # fmt: skip
-    methods["CATRE, re-crop each iteration"] = ("catre", {"recrop": True, "fit_gate": False}, "catre_recrop")
-    methods["CATRE, plane removed"] = ("catre", {"remove_plane": True, "fit_gate": False}, "catre_plane")
+    methods["CATRE, fit gate with the init"] = (
+        "catre", {"fit_gate": True, "gate_init": True, "draws": 1}, "catre_gate_init"
+    )  # fmt: skip
+    methods["CATRE, re-crop each iteration"] = (
+        "catre", {"recrop": True, "fit_gate": False, "draws": 1}, "catre_recrop"
+    )  # fmt: skip
+    methods["CATRE, plane removed"] = (
+        "catre", {"remove_plane": True, "fit_gate": False, "draws": 1}, "catre_plane"
+    )  # fmt: skip
     methods["CATRE, plane removed + re-crop"] = (
         "catre",
-        {"remove_plane": True, "recrop": True, "fit_gate": False},
+        {"remove_plane": True, "recrop": True, "fit_gate": False, "draws": 1},
         "catre_both",
     )
 
@@ -182,7 +190,7 @@ def main() -> None:
             refine_dataset(data, init, path, refiner, progress=False, overwrite=True)
             timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
             raw = read_raw_results(path)
-            if name in ("CATRE", "CATRE, fit gate", "CATRE, fit gate with the init"):
+            if name.startswith("CATRE") and opts.get("recrop") is not True and not opts.get("remove_plane"):
                 for k, rep in enumerate(evaluate_iterations(raw)):
                     if k:
                         table[f"{name} iteration {k}"] = rep.summary()  # "CATRE": no gate

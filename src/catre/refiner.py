@@ -18,6 +18,7 @@ from .data.observation import FailReason, fit_support_plane, observe_frame, samp
 from .data.priors import bundled_prior, instance_prior, resolve_prior
 from .geometry.boxes import model_box
 from .geometry.fit import fit_score
+from .geometry.rotations import mean_rotation
 from .model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from .model.checkpoint import load_checkpoint, load_official
 from .model.config import CatreConfig, get_config
@@ -27,6 +28,10 @@ ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]
 
 #: Fewer observed points than this carry no usable shape evidence.
 MIN_POINTS = 8
+
+#: Observed points per object that :meth:`FrameRefiner.refine_frame` keeps for the extra draws of
+#: :attr:`Refiner.draws` (the whole ball cloud of a typical object at 640x480).
+POOL_POINTS = 2048
 
 
 @dataclass
@@ -153,6 +158,8 @@ class FrameRefiner(abc.ABC):
     #: no iterations to gate
     fit_gate: bool = False
     gate_init: bool = False
+    #: CATRE's point draws per iteration (:attr:`Refiner.draws`); 1 for the baselines
+    draws: int = 1
     #: category -> prior points (box side 1) used instead of the bundled priors when
     #: :meth:`refine_frame` gets category names (e.g. :func:`catre.data.priors.load_mean_shapes`
     #: of SPD's mean shapes); None: the bundled ones
@@ -175,9 +182,11 @@ class FrameRefiner(abc.ABC):
         """Refine one object ``(N, 3)`` or a batch ``(B, N, 3)`` (see :meth:`Refiner.refine`)."""
 
     def _refine_call(self, points: np.ndarray, prior: np.ndarray, R: np.ndarray, t: np.ndarray,
-                     s: np.ndarray | None, iters: int, gate_init: np.ndarray) -> RefineResult:  # fmt: skip
+                     s: np.ndarray | None, iters: int, gate_init: np.ndarray,
+                     pool: Sequence[np.ndarray] | None = None) -> RefineResult:  # fmt: skip
         """:meth:`refine` with a per-object ``gate_init (B,)`` for this call only (no attribute is
-        changed, so one refiner can serve several threads). Methods without a fit gate ignore it."""
+        changed, so one refiner can serve several threads) and ``pool``, each object's observed
+        cloud for the extra draws of :attr:`Refiner.draws`. Methods without them ignore both."""
         return self.refine(points, prior, R, t, s, iters=iters)
 
     def check_level(self, prior: Any, s: Any) -> None:
@@ -325,7 +334,8 @@ class FrameRefiner(abc.ABC):
             inside = m_all.any(axis=0) if m_all.ndim == 3 else np.isin(m_all, np.asarray(instance_ids))
             plane = fit_support_plane(depth, K, depth_scale, rng=self.seed, exclude=inside)
 
-        def observe(sel: np.ndarray, R_c: np.ndarray, t_c: np.ndarray, s_c: np.ndarray) -> Any:
+        def observe(sel: np.ndarray, R_c: np.ndarray, t_c: np.ndarray, s_c: np.ndarray,
+                    n_points: int = self.n_obs) -> Any:  # fmt: skip
             m = np.asarray(masks)
             if self.instance:  # the ball is centred on the model's box, wherever its origin is
                 t_c = t_c + np.einsum("bij,bj->bi", R_c, centre[sel])
@@ -335,7 +345,7 @@ class FrameRefiner(abc.ABC):
                 m[sel] if m.ndim == 3 else m,
                 t_c,
                 s_c,
-                n_points=self.n_obs,
+                n_points=n_points,
                 rng=[np.random.default_rng(seeds[i]) for i in sel],
                 ball=ball,
                 depth_scale=depth_scale,
@@ -368,7 +378,12 @@ class FrameRefiner(abc.ABC):
                                              s0[idx], idx, iters)  # fmt: skip
             else:
                 s_in = None if self.instance else s0[idx]
-                out = self._refine_call(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters, gated[idx])
+                pool = None
+                if self.draws > 1:  # the draws beyond the first come from the whole ball cloud
+                    big = observe(idx, R0[idx], t0[idx], s0[idx], n_points=max(POOL_POINTS, self.n_obs))
+                    pool = [np.unique(c, axis=0) for c in big.points]
+                out = self._refine_call(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters, gated[idx],
+                                        pool)  # fmt: skip
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -481,6 +496,8 @@ class Refiner(FrameRefiner):
         fit_gate: keep an iteration's estimate only when it explains the observation better
             (:attr:`fit_gate`; on by default, ``False`` returns the last iteration as the reference
             implementation does).
+        draws: independent N_o-point draws of each observed cloud whose network outputs are
+            averaged at every iteration (:attr:`draws`; 1, the paper's, by default).
     """
 
     #: The fit gate: iteration 1's estimate is always taken; each later iteration's estimate
@@ -500,6 +517,16 @@ class Refiner(FrameRefiner):
     #: 5°2cm -3 points). Ties keep the init. Set per call, per object, by
     #: :meth:`refine_frame`'s ``gate_init``.
     gate_init: bool = False
+    #: Point draws per iteration: the network runs on ``draws`` independent samples of N_o points
+    #: of each observed cloud, and the next pose is their mean (rotation: the chordal mean, the
+    #: nearest rotation to the mean matrix; translation and size: the mean). Draw 0 is the sample
+    #: that ``draws=1`` uses, and the fit gate scores on it. The others come from the whole
+    #: observed cloud: the frame's ball cloud in :meth:`refine_frame`, the given points in
+    #: :meth:`refine` (when they are exactly N_o, the same points in other orders). Why: one
+    #: draw's output depends on which points were drawn and in which order (``conv_p`` weighs
+    #: every point index differently), and the mean removes that part of the error; it costs
+    #: ``draws`` times the network's work (MODEL_CARD.md, "Point draws").
+    draws: int = 1
 
     def __init__(
         self,
@@ -511,6 +538,7 @@ class Refiner(FrameRefiner):
         seed: int = 0,
         compile: bool = False,
         fit_gate: bool = True,
+        draws: int = 1,
     ) -> None:
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -530,6 +558,7 @@ class Refiner(FrameRefiner):
         self.chunk_size = chunk_size or auto_chunk(self.model.config)
         self.seed = seed
         self.fit_gate = bool(fit_gate)
+        self.draws = check_count(draws, "draws")
         if compile:
             # One iteration's network is compiled (inductor); the loop and pose maths stay eager.
             # Measured no faster than eager on the 2-core CPU here; meant for GPUs.
@@ -611,20 +640,20 @@ class Refiner(FrameRefiner):
         return self._refine_call(points, prior, R, t, s, self.resolve_iters(iters), None)
 
     def _refine_call(self, points: Any, prior: Any, R: Any, t: Any, s: Any, iters: int,
-                     gate_init: Any) -> RefineResult:  # fmt: skip
-        """:meth:`refine` with ``gate_init`` (None: :attr:`gate_init`; a bool or ``(B,)``) for this
-        call only."""
+                     gate_init: Any, pool: Sequence[np.ndarray] | None = None) -> RefineResult:  # fmt: skip
+        """:meth:`refine` with ``gate_init`` (None: :attr:`gate_init`; a bool or ``(B,)``) and the
+        clouds of the extra draws (``pool``: B ``(N_i, 3)``; None: ``points``) for this call only."""
         iters = self.resolve_iters(iters)
         self.check_level(prior, s)
         gate_init = self.gate_init if gate_init is None else gate_init
         if self.instance:
-            return self._refine_instance(points, prior, R, t, iters, gate_init)
+            return self._refine_instance(points, prior, R, t, iters, gate_init, pool)
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
         pri = self._prepare_prior(prior, B)
 
-        hist_R, hist_t, hist_s = self._run(obs, pri, R0, t0, s0, iters)
+        hist_R, hist_t, hist_s = self._run(self._draw(obs, points, pool, single), pri, R0, t0, s0, iters)
         fits = self._fits(lambda k: fit_score(obs, pri, hist_R[k], hist_t[k], hist_s[k]), iters)
         hist_R, hist_t, hist_s, fit = self._gate(
             fits,
@@ -642,13 +671,14 @@ class Refiner(FrameRefiner):
         return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit)
 
     def _refine_instance(self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike,
-                         iters: int, gate_init: Any) -> RefineResult:  # fmt: skip
+                         iters: int, gate_init: Any,
+                         pool: Sequence[np.ndarray] | None) -> RefineResult:  # fmt: skip
         """Instance level: pose the model's box centre, run the network, move back to the origin."""
         obs, models, centre, size, R0, t_box, single = self._instance_inputs(points, model_points, R, t)
         cfg = self.config
         pri = np.stack([instance_prior(m - c, cfg.instance_prior, cfg.n_prior, seed=self.seed)
                         for m, c in zip(models, centre, strict=True)])  # fmt: skip
-        hist_R, hist_t, hist_s = self._run(obs, pri, R0, t_box, size, iters)
+        hist_R, hist_t, hist_s = self._run(self._draw(obs, points, pool, single), pri, R0, t_box, size, iters)
         # fit on the model's surface (box-corner priors have no surface), normalised by the box as
         # every prior of fit_score (its tolerance scales with the size); t_box poses that box
         surf = np.stack([instance_prior(m - c, "fps", min(256, len(m)), seed=self.seed)
@@ -706,20 +736,59 @@ class Refiner(FrameRefiner):
             keep = keep[1:]
         return (*(h[keep, cols] for h in hist), fits[keep[-1], cols])
 
+    def _draw(self, obs: np.ndarray, points: Any, pool: Sequence[np.ndarray] | None,
+              single: bool) -> np.ndarray:  # fmt: skip
+        """``(draws, B, N_o, 3)``: ``obs`` then :attr:`draws` - 1 more samples of each object's
+        ``pool`` cloud (default: the given ``points``), each object with its own generators."""
+        if self.draws == 1:
+            return obs[None]
+        clouds: Sequence[Any]
+        if pool is not None:
+            clouds = pool
+        elif isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]) and not single:
+            clouds = points
+        else:
+            given = points.detach().cpu() if isinstance(points, torch.Tensor) else points
+            arr = np.asarray(given, np.float32)
+            clouds = list(arr[None] if arr.ndim == 2 else arr)
+        if len(clouds) != len(obs):
+            raise ValueError(f"pool holds {len(clouds)} cloud(s) for {len(obs)} objects")
+        out = np.empty((self.draws, *obs.shape), np.float32)
+        out[0] = obs
+        for j in range(1, self.draws):
+            for b, c in enumerate(clouds):
+                rng = np.random.default_rng((self.seed, j))
+                out[j, b] = sample_points(np.asarray(c, np.float32), obs.shape[1], rng)
+        return out
+
     def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
              iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-        """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))``, chunk by chunk."""
-        B = len(R)
+        """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))``, chunk by
+        chunk, from ``obs (D, B, N_o, 3)``: D point draws whose outputs are averaged (:attr:`draws`)."""
+        D, B = obs.shape[:2]
         hist_R = np.empty((iters, B, 3, 3), dtype=np.float32)
         hist_t = np.empty((iters, B, 3), dtype=np.float32)
         hist_s = np.empty((iters, B, 3), dtype=np.float32)
+        chunk = max(1, self.chunk_size // D)  # a chunk holds D draws of each of its objects
         with torch.inference_mode():
-            for lo in range(0, B, self.chunk_size):
-                sl = slice(lo, min(lo + self.chunk_size, B))
-                pose = Pose(*(self._tensor(x[sl]) for x in (R, t, s)))
-                poses = self.iterate(self._tensor(obs[sl]), self._tensor(pri[sl]), pose, iters=iters)
-                for k, p in enumerate(poses):
-                    hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = (x.float().cpu().numpy() for x in p)
+            for lo in range(0, B, chunk):
+                sl = slice(lo, min(lo + chunk, B))
+                if D == 1:  # all iterations in one call
+                    pose = Pose(*(self._tensor(x[sl]) for x in (R, t, s)))
+                    poses = self.iterate(self._tensor(obs[0, sl]), self._tensor(pri[sl]), pose, iters=iters)
+                    for k, p in enumerate(poses):
+                        hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = (x.float().cpu().numpy() for x in p)
+                    continue
+                n = sl.stop - sl.start  # draw-major: row j * n + i is draw j of object i
+                o = self._tensor(obs[:, sl].reshape(D * n, *obs.shape[2:]))
+                p_ = self._tensor(np.concatenate([pri[sl]] * D))
+                cur = [np.asarray(x[sl], np.float32) for x in (R, t, s)]
+                for k in range(iters):
+                    pose = Pose(*(self._tensor(np.concatenate([x] * D)) for x in cur))
+                    out = self.iterate(o, p_, pose, iters=1)[0]
+                    Rk, tk, sk = (x.float().cpu().numpy().reshape(D, n, *x.shape[1:]) for x in out)
+                    cur = [mean_rotation(Rk).astype(np.float32), tk.mean(axis=0), sk.mean(axis=0)]
+                    hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = cur
         return hist_R, hist_t, hist_s
 
     def iterate(

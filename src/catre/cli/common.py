@@ -115,6 +115,21 @@ def add_fit_gate_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_draws_arg(p: argparse.ArgumentParser, default: int | None = 1) -> None:
+    """``--draws K``: :attr:`catre.Refiner.draws` (CATRE only); ``default`` None: the library's
+    (:func:`catre.pipeline.make_refiner`)."""
+    what = "8 at the category level, 1 at the instance level" if default is None else f"{default}"
+    p.add_argument(
+        "--draws",
+        type=int,
+        default=default,
+        metavar="K",
+        help="average the network's outputs over K independent point draws of each observed cloud "
+        f"at every iteration (catre.Refiner.draws; default {what}; 1 is the paper's; K times the "
+        "network's work)",
+    )
+
+
 def add_gate_init_arg(p: argparse.ArgumentParser, default: bool) -> None:
     """``--gate-init`` / ``--no-gate-init``: :attr:`catre.Refiner.gate_init` (with the fit gate)."""
     p.add_argument(
@@ -132,6 +147,14 @@ def fit_gate_of(args: argparse.Namespace) -> bool:
     if args.fit_gate is not None:
         return bool(args.fit_gate)
     return not getattr(args, "official", None)
+
+
+def draws_of(args: argparse.Namespace) -> int | None:
+    """``--draws`` resolved: as given, else 1 with ``--official`` (the released weights run as the
+    reference does), else None (the library's default, :func:`catre.pipeline.make_refiner`)."""
+    if args.draws is not None:
+        return int(args.draws)
+    return 1 if getattr(args, "official", None) else None
 
 
 def icp_options(args: argparse.Namespace) -> dict[str, object]:

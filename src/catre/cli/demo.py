@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_fit_gate_arg, add_model_args, add_observation_args, fit_gate_of
+from .common import add_draws_arg, add_fit_gate_arg, add_model_args, add_observation_args, fit_gate_of
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -33,6 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_model_args(p)
     add_observation_args(p)
     add_fit_gate_arg(p)
+    add_draws_arg(p)
     p.set_defaults(func=run)
 
 
@@ -67,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise ValueError(f"--out must name a .png or .jpg image, got {args.out!r}")
     model, kind = demo_model(args)
-    ref = catre.Refiner(model, precision=args.precision, seed=args.seed, fit_gate=fit_gate_of(args))
+    ref = catre.Refiner(model, precision=args.precision, seed=args.seed, fit_gate=fit_gate_of(args),
+                        draws=args.draws)  # fmt: skip
     ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
     rep = run_demo(ref, scene=args.scene, seed=args.seed, categories=args.category, iters=args.iters)
     out = rep.result

@@ -11,11 +11,13 @@ from __future__ import annotations
 import argparse
 
 from .common import (
+    add_draws_arg,
     add_fit_gate_arg,
     add_icp_args,
     add_model_args,
     add_observation_args,
     add_priors_arg,
+    draws_of,
     fit_gate_of,
     load_priors_arg,
     print_refine_report,
@@ -83,6 +85,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     add_observation_args(p)
     add_fit_gate_arg(p)
+    add_draws_arg(p, default=None)
     add_priors_arg(p)
     add_icp_args(p)
     add_model_args(p)
@@ -116,8 +119,11 @@ def run(args: argparse.Namespace) -> int:
     switches = {"recrop": args.recrop, "remove_plane": args.remove_plane, **icp_options(args)}
     if args.method == "catre":
         switches["fit_gate"] = fit_gate_of(args)
+        switches["draws"] = draws_of(args)
     elif args.fit_gate:
         raise ValueError(f"--fit-gate: gates CATRE's iterations; --method {args.method} has none")
+    elif args.draws not in (None, 1):
+        raise ValueError(f"--draws: averages CATRE's network outputs; --method {args.method} has none")
     if args.priors is not None and args.format == "bop" and args.prior != "category":
         raise ValueError("--priors: category priors; with --format bop only for --prior category")
     switches["priors"] = load_priors_arg(args)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from .common import (
+    add_draws_arg,
     add_fit_gate_arg,
     add_gate_init_arg,
     add_model_args,
@@ -68,6 +69,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_observation_args(p)
     add_fit_gate_arg(p)
     add_gate_init_arg(p, default=True)
+    add_draws_arg(p)
     add_priors_arg(p)
     p.set_defaults(func=run)
 
@@ -82,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed,
-                        fit_gate=fit_gate_of(args))  # fmt: skip
+                        fit_gate=fit_gate_of(args), draws=args.draws)  # fmt: skip
     ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
     ref.priors = load_priors_arg(args)
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,

@@ -35,6 +35,7 @@ __all__ = [
     "matrix_to_euler",
     "matrix_to_rot6d",
     "matrix_to_rot6d_np",
+    "mean_rotation",
     "perturb_rotation",
     "project_to_so3",
     "random_rotation",
@@ -336,6 +337,23 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
     U = U.copy()
     U[..., :, 2] *= d[..., None]
     return U @ Vt
+
+
+def mean_rotation(R: np.ndarray) -> np.ndarray:
+    """Chordal mean of ``R: (D, ..., 3, 3)`` over its first axis -> ``(..., 3, 3)``: the rotation
+    nearest (Frobenius norm) to the mean matrix (Hartley et al., IJCV 2013). A mean over rotations
+    that contain a non-finite entry is all NaN, so a diverged estimate stays visible.
+    """
+    R = as_float_array(R, "R")
+    check_trailing_shape(R, "R", (3, 3))
+    if R.ndim < 3 or len(R) == 0:
+        raise ValueError(f"R must have shape (D, ..., 3, 3) with D >= 1, got {R.shape}")
+    M = R.mean(axis=0)
+    out = np.full(M.shape, np.nan)
+    ok = np.all(np.isfinite(M), axis=(-2, -1))
+    if ok.any():
+        out[ok] = project_to_so3(M[ok])
+    return out
 
 
 def is_rotation(R: np.ndarray, atol: float = 1e-6) -> np.ndarray:

@@ -38,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..baselines import IcpRefiner, NoRefiner
+from ..checks import check_count
 from ..data.inits import (
     InitFrame,
     init_masks,
@@ -66,6 +67,14 @@ Method = Literal["catre", "icp", "none"]
 METHODS: tuple[str, ...] = ("catre", "icp", "none")
 
 
+#: Point draws per iteration of a category-level CATRE built here (:attr:`catre.Refiner.draws`):
+#: dataset refinement is accuracy first. Measured (MODEL_CARD.md, "Point draws"): 8 draws raise
+#: 5°2cm by 0.7-1.7 points on every real-shape mask set and 1.7 on the held-out synthetic set, at
+#: 6-7x the time per object on a 2-core CPU. The instance level keeps 1 (ADD(-S) 0.1d -0.4 / -0.7),
+#: and so do catre.Refiner itself, the tracker and the demo (speed first).
+CATEGORY_DRAWS = 8
+
+
 def make_refiner(
     method: Method = "catre",
     model: CATRE | None = None,
@@ -83,6 +92,7 @@ def make_refiner(
     fit_gate: bool | None = None,
     priors: Mapping[str, np.ndarray] | None = None,
     gate_init: bool = False,
+    draws: int | None = None,
 ) -> FrameRefiner:
     """The refiner of a method name.
 
@@ -101,6 +111,8 @@ def make_refiner(
             (:attr:`catre.refiner.FrameRefiner.priors`; e.g. SPD's mean shapes through
             :func:`catre.data.priors.load_mean_shapes`), for every method alike.
         gate_init: :attr:`catre.Refiner.gate_init` (``"catre"`` with the fit gate only).
+        draws: :attr:`catre.Refiner.draws`, point draws averaged per iteration (``"catre"`` only);
+            default :data:`CATEGORY_DRAWS` for a category-level CATRE, 1 at the instance level.
     """
     if fit_gate and method != "catre":
         raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
@@ -108,12 +120,17 @@ def make_refiner(
         raise ValueError(f"gate_init: a CATRE option; method {method!r} does not take it")
     if gate_init and (fit_gate is False or recrop):
         raise ValueError("gate_init: needs the fit gate, which is not applied with recrop")
+    if draws is not None:
+        check_count(draws, "draws")
+        if draws > 1 and method != "catre":
+            raise ValueError(f"draws: averages CATRE's network outputs; method {method!r} has none")
     ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
                 icp_max_iter)  # fmt: skip
     ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
     ref.fit_gate = method == "catre" if fit_gate is None else bool(fit_gate)
     if method == "catre":
         ref.gate_init = bool(gate_init)
+        ref.draws = int(draws) if draws is not None else 1 if ref.instance else CATEGORY_DRAWS
     if priors is not None:
         if ref.instance:
             raise ValueError("priors: category priors do not apply to an instance-level refiner")
@@ -455,6 +472,7 @@ def refine_dataset(
         "recrop": refiner.recrop,
         "remove_plane": refiner.remove_plane,
         "fit_gate": refiner.fit_gate,
+        "draws": refiner.draws,
         "priors": "bundled" if refiner.priors is None else "given (FrameRefiner.priors)",
         "iters": iters,
         "n_obs": refiner.n_obs,
