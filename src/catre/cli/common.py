@@ -118,7 +118,11 @@ def add_fit_gate_arg(p: argparse.ArgumentParser) -> None:
 def add_draws_arg(p: argparse.ArgumentParser, default: int | None = 1) -> None:
     """``--draws K``: :attr:`catre.Refiner.draws` (CATRE only); ``default`` None: the library's
     (:func:`catre.pipeline.make_refiner`)."""
-    what = "8 at the category level, 1 at the instance level" if default is None else f"{default}"
+    what = (
+        "8 at the category level, 1 at the instance level and with --official"
+        if default is None
+        else f"{default}"
+    )
     p.add_argument(
         "--draws",
         type=int,
