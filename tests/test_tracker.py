@@ -156,6 +156,7 @@ def test_track_cli(sequence: Path, tmp_path: Path, capsys) -> None:
     assert {"miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "per_class", "hz"} <= set(m)
     assert m["fit_gate"] is True and m["gate_init"] is True  # the tracker's defaults, recorded
     assert m["motion"] == "camera" and 0 <= m["predicted_updates"] <= m["n_frames"]
+    assert m["draws"] == 1  # the tracker's default: one point draw per iteration
 
 
 # ----------------------------------------------------------------------------- eval tracking, --init

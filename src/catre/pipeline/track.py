@@ -316,6 +316,7 @@ def track_sequences(
         "fit_gate": gates,
         "gate_init": bool(gate_init and gates),
         "recrop": bool(refiner.recrop),
+        "draws": int(getattr(refiner, "draws", 1)),
         "motion": motion,
         "predicted_updates": rep.predicted,
     }
