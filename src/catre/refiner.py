@@ -101,6 +101,16 @@ class FrameRefineResult:
 def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> np.ndarray:
     """Points as ``(B, n_obs, 3)``: used as given when N == n_obs, else resampled (each cloud
     with a fresh generator of ``seed``)."""
+    clouds = _as_clouds(points, B, single)
+    out = np.empty((B, n_obs, 3), dtype=np.float32)
+    for i, c in enumerate(clouds):
+        # each cloud from its own generator: a pose must not depend on its batch-mates
+        out[i] = c if len(c) == n_obs else sample_points(c, n_obs, np.random.default_rng(seed))
+    return out
+
+
+def _as_clouds(points: Any, B: int, single: bool) -> list[np.ndarray]:
+    """The given points as B checked ``(N_i, 3)`` clouds (finite, enough points, metres)."""
     if isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]):
         clouds = [as_finite_array(p, f"points[{i}]") for i, p in enumerate(points)]
         if single and len(clouds) != 1:
@@ -114,7 +124,6 @@ def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> 
         clouds = list(arr)
     if len(clouds) != B:
         raise ValueError(f"points holds {len(clouds)} cloud(s) but R holds {B} pose(s)")
-    out = np.empty((B, n_obs, 3), dtype=np.float32)
     for i, c in enumerate(clouds):
         if c.ndim != 2 or c.shape[-1] != 3:
             raise ValueError(f"points[{i}] must have shape (N, 3), got {c.shape}")
@@ -127,9 +136,7 @@ def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> 
             )
         if np.ptp(c, axis=0).max() < 1e-4:
             raise ValueError(f"points[{i}] is degenerate: all its points lie within 0.1 mm of each other")
-        # each cloud from its own generator: a pose must not depend on its batch-mates
-        out[i] = c if len(c) == n_obs else sample_points(c, n_obs, np.random.default_rng(seed))
-    return out
+    return clouds
 
 
 class FrameRefiner(abc.ABC):
@@ -742,23 +749,18 @@ class Refiner(FrameRefiner):
         ``pool`` cloud (default: the given ``points``), each object with its own generators."""
         if self.draws == 1:
             return obs[None]
-        clouds: Sequence[Any]
-        if pool is not None:
-            clouds = pool
-        elif isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]) and not single:
-            clouds = points
-        else:
-            given = points.detach().cpu() if isinstance(points, torch.Tensor) else points
-            arr = np.asarray(given, np.float32)
-            clouds = list(arr[None] if arr.ndim == 2 else arr)
+        clouds = (
+            [np.asarray(c, np.float32) for c in pool]
+            if pool is not None
+            else _as_clouds(points, len(obs), single)
+        )
         if len(clouds) != len(obs):
             raise ValueError(f"pool holds {len(clouds)} cloud(s) for {len(obs)} objects")
         out = np.empty((self.draws, *obs.shape), np.float32)
         out[0] = obs
         for j in range(1, self.draws):
-            for b, c in enumerate(clouds):
-                rng = np.random.default_rng((self.seed, j))
-                out[j, b] = sample_points(np.asarray(c, np.float32), obs.shape[1], rng)
+            for b, c in enumerate(clouds):  # each object its own generator, as prepare_points
+                out[j, b] = sample_points(c, obs.shape[1], np.random.default_rng((self.seed, j)))
         return out
 
     def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
