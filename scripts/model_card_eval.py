@@ -11,9 +11,11 @@ the shipped (or given) weights, all through :func:`catre.pipeline.refine_dataset
 inputs (the same masks, the same sampled points, the same seeds), then the NOCS protocol on every
 result set and on every CATRE iteration (also with the fit gate, ``--fit-gate``), and CATRE once
 more with the support plane removed
-(``--remove-plane``), all with one point draw per iteration, and the fit gate once more with
-``--draws K`` point draws per iteration (default 8, ``catre refine``'s default; 1 skips it).
-Writes OUT/model_card.md and OUT/model_card.json.
+(``--remove-plane``), all with one point draw per iteration and every box turned at every
+iteration, and the fit gate once more with ``--draws K`` point draws per iteration (default 8;
+1 skips it), as ``catre refine`` runs it (the camera's rotation held after 2 iterations) and
+with every rotation iteration (``--rot-iters none``). Writes OUT/model_card.md and
+OUT/model_card.json.
 """
 
 from __future__ import annotations
@@ -78,15 +80,15 @@ def main() -> None:
             refine_dataset(data, init, path, make_refiner(method, model, **opts), overwrite=True)  # type: ignore[arg-type]
             timings[f"{name}_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    plain = make_refiner("catre", model, fit_gate=False, draws=1)  # the paper's
+    plain = make_refiner("catre", model, fit_gate=False, draws=1, rot_iters={})  # the paper's
     rep = refine_dataset(data, init, out / "catre", plain, overwrite=True)
     timings["catre_s"] = time.perf_counter() - tic
     timings["catre_objects_per_s"] = rep.objects_per_s
     # the support-plane ablation (catre refine --remove-plane)
-    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False, draws=1)
+    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False, draws=1, rot_iters={})
     refine_dataset(data, init, out / "catre_plane", plane, overwrite=True)
     # the fit gate (catre refine --fit-gate)
-    gate = make_refiner("catre", model, fit_gate=True, draws=1)
+    gate = make_refiner("catre", model, fit_gate=True, draws=1, rot_iters={})
     refine_dataset(data, init, out / "catre_gate", gate, overwrite=True)
     if args.draws > 1:  # point draws (catre refine --draws K)
         tic = time.perf_counter()
@@ -94,6 +96,9 @@ def main() -> None:
         rep = refine_dataset(data, init, out / f"catre_gate_draws{args.draws}", drawn, overwrite=True)
         timings[f"catre_gate_draws{args.draws}_s"] = time.perf_counter() - tic
         timings[f"catre_gate_draws{args.draws}_objects_per_s"] = rep.objects_per_s
+        # the same without catre refine's per-category rotation iterations (--rot-iters none)
+        allrot = make_refiner("catre", model, fit_gate=True, draws=args.draws, rot_iters={})
+        refine_dataset(data, init, out / f"catre_gate_draws{args.draws}_allrot", allrot, overwrite=True)
 
     table: dict[str, dict] = {}
     for name, (_, _, path) in rows.items():
@@ -108,6 +113,8 @@ def main() -> None:
         for k, r in enumerate(evaluate_iterations(read_raw_results(out / f"catre_gate_draws{args.draws}"))):
             if k:
                 table[f"CATRE + fit gate, {args.draws} draws, iteration {k}"] = r.summary()
+        last = evaluate_nocs(read_raw_results(out / f"catre_gate_draws{args.draws}_allrot")).summary()
+        table[f"CATRE + fit gate, {args.draws} draws, every rotation iteration (4)"] = last
     plane_rep = evaluate_nocs(read_raw_results(out / "catre_plane"))
     table["CATRE, no gate, plane removed (4 iterations)"] = plane_rep.summary()
     lines = ["| | " + " | ".join(HEAD) + " |", "|---|" + "---|" * len(HEAD)]

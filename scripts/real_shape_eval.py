@@ -15,7 +15,8 @@ object one of them), rendered with the depth-sensor model, and given SPD-profile
 
 On each mask set, "no refinement", ICP (point-to-point, and with a uniform scale) and CATRE (one
 point draw per iteration: plain, with the fit gate, the fit gate with the init competing, the
-re-crop and the plane removal; and the fit gate with 8 point draws, ``catre refine``'s default) run
+re-crop and the plane removal; the fit gate with 8 point draws as ``catre refine`` runs it, the
+camera's rotation held after 2 iterations, and with every rotation iteration) run
 through :func:`catre.pipeline.refine_dataset` on identical inputs (same masks, same sampled
 points, same seeds). Reported: the NOCS protocol for every method and every CATRE iteration,
 5°2cm / IoU75 / 2cm per class, and the relative size error per class before and after. Writes
@@ -115,7 +116,8 @@ def main() -> None:
         "--methods",
         nargs="+",
         metavar="SHORT",
-        help="only these methods (none, icp, icp_scale, icp_plane, catre, catre_gate, catre_gate_init, ...)",
+        help="only these methods (none, icp, icp_scale, icp_plane, catre, catre_gate, catre_draws8, "
+        "catre_draws8_allrot, catre_gate_init, ...)",
     )
     args = ap.parse_args()
     priors = load_mean_shapes(args.priors) if args.priors else None
@@ -148,23 +150,26 @@ def main() -> None:
         methods["ICP point-to-point, plane removed"] = (
             "icp", {"icp_method": "point", "remove_plane": True}, "icp_plane"
         )  # fmt: skip
-    methods["CATRE"] = ("catre", {"fit_gate": False, "draws": 1}, "catre")
-    methods["CATRE, fit gate"] = ("catre", {"fit_gate": True, "draws": 1}, "catre_gate")
+    methods["CATRE"] = ("catre", {"fit_gate": False, "draws": 1, "rot_iters": {}}, "catre")
+    methods["CATRE, fit gate"] = ("catre", {"fit_gate": True, "draws": 1, "rot_iters": {}}, "catre_gate")
     methods["CATRE, fit gate, 8 draws (catre refine's default)"] = (
         "catre", {"fit_gate": True, "draws": 8}, "catre_draws8"
     )  # fmt: skip
+    methods["CATRE, fit gate, 8 draws, every rotation iteration"] = (
+        "catre", {"fit_gate": True, "draws": 8, "rot_iters": {}}, "catre_draws8_allrot"
+    )  # fmt: skip
     methods["CATRE, fit gate with the init"] = (
-        "catre", {"fit_gate": True, "gate_init": True, "draws": 1}, "catre_gate_init"
+        "catre", {"fit_gate": True, "gate_init": True, "draws": 1, "rot_iters": {}}, "catre_gate_init"
     )  # fmt: skip
     methods["CATRE, re-crop each iteration"] = (
-        "catre", {"recrop": True, "fit_gate": False, "draws": 1}, "catre_recrop"
+        "catre", {"recrop": True, "fit_gate": False, "draws": 1, "rot_iters": {}}, "catre_recrop"
     )  # fmt: skip
     methods["CATRE, plane removed"] = (
-        "catre", {"remove_plane": True, "fit_gate": False, "draws": 1}, "catre_plane"
+        "catre", {"remove_plane": True, "fit_gate": False, "draws": 1, "rot_iters": {}}, "catre_plane"
     )  # fmt: skip
     methods["CATRE, plane removed + re-crop"] = (
         "catre",
-        {"remove_plane": True, "recrop": True, "fit_gate": False, "draws": 1},
+        {"remove_plane": True, "recrop": True, "fit_gate": False, "draws": 1, "rot_iters": {}},
         "catre_both",
     )
 

@@ -19,6 +19,7 @@ from .data.priors import bundled_prior, instance_prior, resolve_prior
 from .geometry.boxes import model_box
 from .geometry.fit import fit_score
 from .geometry.rotations import mean_rotation
+from .geometry.symmetry import CATEGORIES
 from .model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from .model.checkpoint import load_checkpoint, load_official
 from .model.config import CatreConfig, get_config
@@ -109,6 +110,23 @@ def prepare_points(points: Any, B: int, single: bool, n_obs: int, seed: int) -> 
     return out
 
 
+def check_rot_iters(rot_iters: Mapping[str, int] | None, instance: bool = False) -> dict[str, int] | None:
+    """:attr:`Refiner.rot_iters` checked: known category names, whole numbers >= 0, and none at
+    the instance level (no categories there); returned as a dict (None stays None)."""
+    if rot_iters is None:
+        return None
+    if not isinstance(rot_iters, Mapping):
+        raise ValueError(f"rot_iters must map category names to iteration counts, got {rot_iters!r}")
+    unknown = sorted(str(c) for c in rot_iters if c not in CATEGORIES)
+    if unknown:
+        raise ValueError(f"rot_iters: unknown categor{'y' if len(unknown) == 1 else 'ies'} {unknown} "
+                         f"(known: {list(CATEGORIES)})")  # fmt: skip
+    out = {str(c): check_count(k, f"rot_iters[{c!r}]", minimum=0) for c, k in rot_iters.items()}
+    if out and instance:
+        raise ValueError("rot_iters: an instance-level refiner has no categories to hold")
+    return out
+
+
 def _as_clouds(points: Any, B: int, single: bool) -> list[np.ndarray]:
     """The given points as B checked ``(N_i, 3)`` clouds (finite, enough points, metres)."""
     if isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]):
@@ -167,6 +185,8 @@ class FrameRefiner(abc.ABC):
     gate_init: bool = False
     #: CATRE's point draws per iteration (:attr:`Refiner.draws`); 1 for the baselines
     draws: int = 1
+    #: CATRE's per-category rotation iterations (:attr:`Refiner.rot_iters`); none for the baselines
+    rot_iters: Mapping[str, int] | None = None
     #: category -> prior points (box side 1) used instead of the bundled priors when
     #: :meth:`refine_frame` gets category names (e.g. :func:`catre.data.priors.load_mean_shapes`
     #: of SPD's mean shapes); None: the bundled ones
@@ -190,11 +210,23 @@ class FrameRefiner(abc.ABC):
 
     def _refine_call(self, points: np.ndarray, prior: np.ndarray, R: np.ndarray, t: np.ndarray,
                      s: np.ndarray | None, iters: int, gate_init: np.ndarray,
-                     pool: Sequence[np.ndarray] | None = None) -> RefineResult:  # fmt: skip
+                     pool: Sequence[np.ndarray] | None = None,
+                     rot_until: np.ndarray | None = None) -> RefineResult:  # fmt: skip
         """:meth:`refine` with a per-object ``gate_init (B,)`` for this call only (no attribute is
-        changed, so one refiner can serve several threads) and ``pool``, each object's observed
-        cloud for the extra draws of :attr:`Refiner.draws`. Methods without them ignore both."""
+        changed, so one refiner can serve several threads), ``pool``, each object's observed
+        cloud for the extra draws of :attr:`Refiner.draws`, and ``rot_until (B,)``, the
+        iterations whose rotation each object takes (:attr:`Refiner.rot_iters`; None: all).
+        Methods without them ignore all three."""
         return self.refine(points, prior, R, t, s, iters=iters)
+
+    def _rot_until(self, categories: Sequence[str], iters: int) -> np.ndarray | None:
+        """``(B,)`` int: how many of the ``iters`` iterations update each object's rotation
+        (:attr:`Refiner.rot_iters` of its category; ``iters`` for the others), or None when every
+        object's rotation takes every iteration."""
+        if not self.rot_iters:
+            return None
+        until = np.array([min(self.rot_iters.get(c, iters), iters) for c in categories], np.int64)
+        return until if np.any(until < iters) else None
 
     def check_level(self, prior: Any, s: Any) -> None:
         """Refuse a prior or size that does not fit the refiner's level (category / instance)."""
@@ -380,9 +412,10 @@ class FrameRefiner(abc.ABC):
         fit = np.full(B, np.nan)
         gated = np.broadcast_to(np.asarray(self.gate_init if gate_init is None else gate_init, bool), (B,))
         if len(idx):
+            rot_until = None if self.instance else self._rot_until([cats[i] for i in idx], iters)
             if recrop and iters > 1:  # no init in the gate with recrop (each iteration sees another cloud)
                 out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx],
-                                             s0[idx], idx, iters)  # fmt: skip
+                                             s0[idx], idx, iters, rot_until)  # fmt: skip
             else:
                 s_in = None if self.instance else s0[idx]
                 pool = None
@@ -390,7 +423,7 @@ class FrameRefiner(abc.ABC):
                     big = observe(idx, R0[idx], t0[idx], s0[idx], n_points=max(POOL_POINTS, self.n_obs))
                     pool = [np.unique(c, axis=0) for c in big.points]
                 out = self._refine_call(obs.points[idx], pri[idx], R0[idx], t0[idx], s_in, iters, gated[idx],
-                                        pool)  # fmt: skip
+                                        pool, rot_until)  # fmt: skip
             # A pose with a non-finite rotation or translation, or a size that is no longer
             # positive, is no pose: report it and keep the init rather than hand out a wrong box.
             bad_R = ~np.all(np.isfinite(out.R), axis=(1, 2))
@@ -423,13 +456,17 @@ class FrameRefiner(abc.ABC):
         s: np.ndarray,
         idx: np.ndarray,
         iters: int,
+        rot_until: np.ndarray | None,
     ) -> RefineResult:
         """One iteration at a time, the cloud re-sampled in the ball around each new estimate
-        (an object whose new ball holds no point keeps its previous cloud)."""
+        (an object whose new ball holds no point keeps its previous cloud); ``rot_until`` as in
+        :meth:`_refine_call`."""
         history = []
         no_init = np.zeros(len(points), bool)
         for k in range(iters):
-            out = self._refine_call(points, pri, R, t, None if self.instance else s, 1, no_init)
+            hold = None if rot_until is None else (rot_until > k).astype(np.int64)  # this 1 iteration
+            out = self._refine_call(points, pri, R, t, None if self.instance else s, 1, no_init,
+                                    rot_until=hold)  # fmt: skip
             R, t, s = (np.asarray(x, np.float64) for x in (out.R, out.t, out.s))
             history.append((out.R, out.t, out.s))
             if k + 1 < iters and np.all(np.isfinite(t)) and np.all(np.isfinite(s) & (s > 0)):
@@ -505,6 +542,8 @@ class Refiner(FrameRefiner):
             implementation does).
         draws: independent N_o-point draws of each observed cloud whose network outputs are
             averaged at every iteration (:attr:`draws`; 1, the paper's, by default).
+        rot_iters: category -> the iterations whose rotation that category takes
+            (:attr:`rot_iters`; None, the paper's: every iteration).
     """
 
     #: The fit gate: iteration 1's estimate is always taken; each later iteration's estimate
@@ -534,6 +573,14 @@ class Refiner(FrameRefiner):
     #: every point index differently), and the mean removes that part of the error; it costs
     #: ``draws`` times the network's work (MODEL_CARD.md, "Point draws").
     draws: int = 1
+    #: Category -> how many iterations update its rotation: from the next iteration on that
+    #: category's rotation is held and the network refines only translation and size (its input
+    #: pose keeps the held rotation). Categories not named take every iteration; 0 never turns
+    #: the box. Applies where the category is known: :meth:`refine_frame`, or :meth:`refine` with
+    #: category names as the prior. Why: a network whose rotation corrections below a few degrees
+    #: are a bias makes a correct rotation worse with every iteration; the shipped weights do so
+    #: for the camera (MODEL_CARD.md, "Point draws").
+    rot_iters: Mapping[str, int] | None = None
 
     def __init__(
         self,
@@ -546,6 +593,7 @@ class Refiner(FrameRefiner):
         compile: bool = False,
         fit_gate: bool = True,
         draws: int = 1,
+        rot_iters: Mapping[str, int] | None = None,
     ) -> None:
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
@@ -566,6 +614,7 @@ class Refiner(FrameRefiner):
         self.seed = seed
         self.fit_gate = bool(fit_gate)
         self.draws = check_count(draws, "draws")
+        self.rot_iters = check_rot_iters(rot_iters, self.config.instance)
         if compile:
             # One iteration's network is compiled (inductor); the loop and pose maths stay eager.
             # Measured no faster than eager on the 2-core CPU here; meant for GPUs.
@@ -644,12 +693,21 @@ class Refiner(FrameRefiner):
                 raises) and the result's ``s`` is the model's box.
             iters: iterations (default: the model's, 4).
         """
-        return self._refine_call(points, prior, R, t, s, self.resolve_iters(iters), None)
+        iters = self.resolve_iters(iters)
+        rot_until = None
+        names = [prior] if isinstance(prior, str) else prior
+        if isinstance(names, (list, tuple)) and all(isinstance(c, str) for c in names) and not self.instance:
+            B = 1 if np.ndim(R) == 2 else len(R)
+            if names and len(names) in (1, B):  # else _prepare_prior names the mismatch
+                rot_until = self._rot_until(list(names) * (B // len(names)), iters)
+        return self._refine_call(points, prior, R, t, s, iters, None, rot_until=rot_until)
 
     def _refine_call(self, points: Any, prior: Any, R: Any, t: Any, s: Any, iters: int,
-                     gate_init: Any, pool: Sequence[np.ndarray] | None = None) -> RefineResult:  # fmt: skip
-        """:meth:`refine` with ``gate_init`` (None: :attr:`gate_init`; a bool or ``(B,)``) and the
-        clouds of the extra draws (``pool``: B ``(N_i, 3)``; None: ``points``) for this call only."""
+                     gate_init: Any, pool: Sequence[np.ndarray] | None = None,
+                     rot_until: np.ndarray | None = None) -> RefineResult:  # fmt: skip
+        """:meth:`refine` with ``gate_init`` (None: :attr:`gate_init`; a bool or ``(B,)``), the
+        clouds of the extra draws (``pool``: B ``(N_i, 3)``; None: ``points``) and each object's
+        rotation iterations (``rot_until (B,)``, :meth:`_rot_until`; None: all) for this call only."""
         iters = self.resolve_iters(iters)
         self.check_level(prior, s)
         gate_init = self.gate_init if gate_init is None else gate_init
@@ -660,7 +718,8 @@ class Refiner(FrameRefiner):
         obs = prepare_points(points, B, single, self.config.n_obs, self.seed)
         pri = self._prepare_prior(prior, B)
 
-        hist_R, hist_t, hist_s = self._run(self._draw(obs, points, pool, single), pri, R0, t0, s0, iters)
+        hist_R, hist_t, hist_s = self._run(self._draw(obs, points, pool, single), pri, R0, t0, s0, iters,
+                                           rot_until)  # fmt: skip
         fits = self._fits(lambda k: fit_score(obs, pri, hist_R[k], hist_t[k], hist_s[k]), iters)
         hist_R, hist_t, hist_s, fit = self._gate(
             fits,
@@ -763,10 +822,11 @@ class Refiner(FrameRefiner):
                 out[j, b] = sample_points(c, obs.shape[1], np.random.default_rng((self.seed, j)))
         return out
 
-    def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray,
-             iters: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    def _run(self, obs: np.ndarray, pri: np.ndarray, R: np.ndarray, t: np.ndarray, s: np.ndarray, iters: int,
+             rot_until: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))``, chunk by
-        chunk, from ``obs (D, B, N_o, 3)``: D point draws whose outputs are averaged (:attr:`draws`)."""
+        chunk, from ``obs (D, B, N_o, 3)``: D point draws whose outputs are averaged (:attr:`draws`);
+        iteration k turns object b only while ``k < rot_until[b]`` (None: always)."""
         D, B = obs.shape[:2]
         hist_R = np.empty((iters, B, 3, 3), dtype=np.float32)
         hist_t = np.empty((iters, B, 3), dtype=np.float32)
@@ -775,7 +835,7 @@ class Refiner(FrameRefiner):
         with torch.inference_mode():
             for lo in range(0, B, chunk):
                 sl = slice(lo, min(lo + chunk, B))
-                if D == 1:  # all iterations in one call
+                if D == 1 and rot_until is None:  # all iterations in one call
                     pose = Pose(*(self._tensor(x[sl]) for x in (R, t, s)))
                     poses = self.iterate(self._tensor(obs[0, sl]), self._tensor(pri[sl]), pose, iters=iters)
                     for k, p in enumerate(poses):
@@ -789,7 +849,11 @@ class Refiner(FrameRefiner):
                     pose = Pose(*(self._tensor(np.concatenate([x] * D)) for x in cur))
                     out = self.iterate(o, p_, pose, iters=1)[0]
                     Rk, tk, sk = (x.float().cpu().numpy().reshape(D, n, *x.shape[1:]) for x in out)
-                    cur = [mean_rotation(Rk).astype(np.float32), tk.mean(axis=0), sk.mean(axis=0)]
+                    R_new = mean_rotation(Rk).astype(np.float32) if D > 1 else Rk[0]
+                    if rot_until is not None:  # a held rotation stays as it is
+                        held = k >= rot_until[sl]
+                        R_new[held] = cur[0][held]
+                    cur = [R_new, tk.mean(axis=0), sk.mean(axis=0)]
                     hist_R[k, sl], hist_t[k, sl], hist_s[k, sl] = cur
         return hist_R, hist_t, hist_s
 

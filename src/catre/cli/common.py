@@ -134,6 +134,36 @@ def add_draws_arg(p: argparse.ArgumentParser, default: int | None = 1) -> None:
     )
 
 
+def add_rot_iters_arg(p: argparse.ArgumentParser) -> None:
+    """``--rot-iters CAT=K ... | none``: :attr:`catre.Refiner.rot_iters` (CATRE only; default the
+    library's, :data:`catre.pipeline.refine.CATEGORY_ROT_ITERS`)."""
+    p.add_argument(
+        "--rot-iters",
+        nargs="+",
+        metavar="CAT=K",
+        help="the iterations whose rotation a category takes; later ones refine only its translation "
+        "and size (catre.Refiner.rot_iters; default camera=2 at the category level, none with "
+        "--official; 'none': every iteration, the paper's)",
+    )
+
+
+def rot_iters_of(args: argparse.Namespace) -> dict[str, int] | None:
+    """``--rot-iters`` parsed: ``{}`` for ``none`` or with ``--official`` (the reference's
+    behaviour), None when not given (the library's default)."""
+    given = getattr(args, "rot_iters", None)
+    if given is None:
+        return {} if getattr(args, "official", None) else None
+    if [g.lower() for g in given] == ["none"]:
+        return {}
+    out: dict[str, int] = {}
+    for item in given:
+        cat, sep, k = item.partition("=")
+        if not sep or not k.strip().isdigit():
+            raise ValueError(f"--rot-iters: expected CATEGORY=K (K a whole number) or 'none', got {item!r}")
+        out[cat.strip()] = int(k)
+    return out
+
+
 def add_gate_init_arg(p: argparse.ArgumentParser, default: bool) -> None:
     """``--gate-init`` / ``--no-gate-init``: :attr:`catre.Refiner.gate_init` (with the fit gate)."""
     p.add_argument(

@@ -17,10 +17,12 @@ from .common import (
     add_model_args,
     add_observation_args,
     add_priors_arg,
+    add_rot_iters_arg,
     draws_of,
     fit_gate_of,
     load_priors_arg,
     print_refine_report,
+    rot_iters_of,
 )
 
 
@@ -86,6 +88,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_observation_args(p)
     add_fit_gate_arg(p)
     add_draws_arg(p, default=None)
+    add_rot_iters_arg(p)
     add_priors_arg(p)
     add_icp_args(p)
     add_model_args(p)
@@ -120,10 +123,13 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "catre":
         switches["fit_gate"] = fit_gate_of(args)
         switches["draws"] = draws_of(args)
+        switches["rot_iters"] = rot_iters_of(args)
     elif args.fit_gate:
         raise ValueError(f"--fit-gate: gates CATRE's iterations; --method {args.method} has none")
     elif args.draws not in (None, 1):
         raise ValueError(f"--draws: averages CATRE's network outputs; --method {args.method} has none")
+    elif rot_iters_of(args):
+        raise ValueError(f"--rot-iters: holds CATRE's rotation updates; --method {args.method} has none")
     if args.priors is not None and args.format == "bop" and args.prior != "category":
         raise ValueError("--priors: category priors; with --format bop only for --prior category")
     switches["priors"] = load_priors_arg(args)

@@ -33,6 +33,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
@@ -52,7 +53,7 @@ from ..data.inits import (
 from ..data.observation import FailReason
 from ..data.types import Frame
 from ..model.catre import CATRE
-from ..refiner import FrameRefiner, FrameRefineResult, Refiner
+from ..refiner import FrameRefiner, FrameRefineResult, Refiner, check_rot_iters
 
 __all__ = [
     "METHODS",
@@ -74,6 +75,13 @@ METHODS: tuple[str, ...] = ("catre", "icp", "none")
 #: and so do catre.Refiner itself, the tracker and the demo (speed first).
 CATEGORY_DRAWS = 8
 
+#: Rotation iterations per category of a category-level CATRE built here
+#: (:attr:`catre.Refiner.rot_iters`): the camera's rotation takes the first 2 of the 4 iterations,
+#: then only its translation and size are refined. Measured (MODEL_CARD.md, "Point draws"): with
+#: the shipped weights the camera's 5° accuracy falls with every iteration after the second (the
+#: network walks away from a right rotation) while its 10° accuracy stops rising there.
+CATEGORY_ROT_ITERS: Mapping[str, int] = MappingProxyType({"camera": 2})
+
 
 def make_refiner(
     method: Method = "catre",
@@ -93,6 +101,7 @@ def make_refiner(
     priors: Mapping[str, np.ndarray] | None = None,
     gate_init: bool = False,
     draws: int | None = None,
+    rot_iters: Mapping[str, int] | None = None,
 ) -> FrameRefiner:
     """The refiner of a method name.
 
@@ -113,6 +122,9 @@ def make_refiner(
         gate_init: :attr:`catre.Refiner.gate_init` (``"catre"`` with the fit gate only).
         draws: :attr:`catre.Refiner.draws`, point draws averaged per iteration (``"catre"`` only);
             default :data:`CATEGORY_DRAWS` for a category-level CATRE, 1 at the instance level.
+        rot_iters: :attr:`catre.Refiner.rot_iters`, the iterations whose rotation each named
+            category takes (``"catre"`` only; ``{}``: every iteration, the paper's); default
+            :data:`CATEGORY_ROT_ITERS` for a category-level CATRE, none at the instance level.
     """
     if fit_gate and method != "catre":
         raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
@@ -124,6 +136,8 @@ def make_refiner(
         check_count(draws, "draws")
         if draws > 1 and method != "catre":
             raise ValueError(f"draws: averages CATRE's network outputs; method {method!r} has none")
+    if rot_iters and method != "catre":
+        raise ValueError(f"rot_iters: holds CATRE's rotation updates; method {method!r} has none")
     ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
                 icp_max_iter)  # fmt: skip
     ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
@@ -131,6 +145,9 @@ def make_refiner(
     if method == "catre":
         ref.gate_init = bool(gate_init)
         ref.draws = int(draws) if draws is not None else 1 if ref.instance else CATEGORY_DRAWS
+        if rot_iters is None:
+            rot_iters = {} if ref.instance else CATEGORY_ROT_ITERS
+        ref.rot_iters = check_rot_iters(rot_iters, ref.instance)
     if priors is not None:
         if ref.instance:
             raise ValueError("priors: category priors do not apply to an instance-level refiner")
@@ -473,6 +490,7 @@ def refine_dataset(
         "remove_plane": refiner.remove_plane,
         "fit_gate": refiner.fit_gate,
         "draws": refiner.draws,
+        "rot_iters": dict(refiner.rot_iters or {}),
         "priors": "bundled" if refiner.priors is None else "given (FrameRefiner.priors)",
         "iters": iters,
         "n_obs": refiner.n_obs,
