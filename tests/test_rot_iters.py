@@ -66,7 +66,7 @@ def test_the_hold_needs_the_category_and_zero_never_turns() -> None:
     assert named.t[0] > t[0, 0] + 1e-3
     # prior points instead of a name: the category is unknown, nothing is held
     points = ref.refine(pts[0], bundled_prior("camera"), R[0], t[0], s[0], iters=3)
-    assert _degrees([(points.R[None], None)], 0, R[0]) == [24]
+    assert round(math.degrees(float(geodesic_angle(points.R, R[0])))) == 24  # 3 x 8°
 
 
 def test_refine_frame_holds_by_category_with_and_without_recrop() -> None:

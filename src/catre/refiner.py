@@ -579,7 +579,7 @@ class Refiner(FrameRefiner):
     #: the box. Applies where the category is known: :meth:`refine_frame`, or :meth:`refine` with
     #: category names as the prior. Why: a network whose rotation corrections below a few degrees
     #: are a bias makes a correct rotation worse with every iteration; the shipped weights do so
-    #: for the camera (MODEL_CARD.md, "Point draws").
+    #: for the camera (MODEL_CARD.md, "Iterations over point seeds, and the camera's rotation hold").
     rot_iters: Mapping[str, int] | None = None
 
     def __init__(

@@ -77,9 +77,11 @@ CATEGORY_DRAWS = 8
 
 #: Rotation iterations per category of a category-level CATRE built here
 #: (:attr:`catre.Refiner.rot_iters`): the camera's rotation takes the first 2 of the 4 iterations,
-#: then only its translation and size are refined. Measured (MODEL_CARD.md, "Point draws"): with
-#: the shipped weights the camera's 5° accuracy falls with every iteration after the second (the
-#: network walks away from a right rotation) while its 10° accuracy stops rising there.
+#: then only its translation and size are refined. Measured (MODEL_CARD.md, "Iterations over point
+#: seeds, and the camera's rotation hold"): with the shipped weights the camera's 5° accuracy falls
+#: with every iteration after the second (the network walks away from a right rotation) while its
+#: 10° accuracy stops rising there; real-shape 5°2cm + 0.4 to + 0.6 (bundled priors), + 0.1
+#: (held-out-free priors), held-out synthetic - 0.2.
 CATEGORY_ROT_ITERS: Mapping[str, int] = MappingProxyType({"camera": 2})
 
 
