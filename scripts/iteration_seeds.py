@@ -81,8 +81,9 @@ def main() -> None:
                     "priors": args.priors or "bundled", "ckpt": args.ckpt or "shipped",
                     "overall": {}, "per_class": {}}  # fmt: skip
     gate = "off" if args.no_fit_gate else "on"
+    last = len(overall["2cm"][0]) - 1
     lines = [f"{n} point seeds, {draws} draw(s), rotation iterations {rot_iters or 'all'}, fit gate "
-             f"{gate}; iterations 0 (init) .. 4, mean ± SD over the seeds:", ""]  # fmt: skip
+             f"{gate}; iterations 0 (init) .. {last}, mean ± SD over the seeds:", ""]  # fmt: skip
     for k, name in KEYS.items():
         a = np.asarray(overall[k])
         mono = sum(_non_decreasing(row) for row in a)
@@ -96,7 +97,7 @@ def main() -> None:
         cells = ", ".join(f"{m:.1f} ± {s:.1f}" for m, s in zip(a.mean(0), a.std(0), strict=True))
         lines.append(f"{name:6s} {cells}  (non-decreasing from iteration 1: {mono} of {n} seeds, "
                      f"mean curve {'yes' if _non_decreasing(a.mean(0)) else 'no'})")  # fmt: skip
-    lines += ["", "Per class, mean over the seeds, iterations 0 .. 4:"]
+    lines += ["", f"Per class, mean over the seeds, iterations 0 .. {last}:"]
     for c, rows in per_class.items():
         if not rows["5deg"]:
             continue

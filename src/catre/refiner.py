@@ -412,7 +412,7 @@ class FrameRefiner(abc.ABC):
         fit = np.full(B, np.nan)
         gated = np.broadcast_to(np.asarray(self.gate_init if gate_init is None else gate_init, bool), (B,))
         if len(idx):
-            rot_until = None if self.instance else self._rot_until([cats[i] for i in idx], iters)
+            rot_until = self._rot_until([cats[i] for i in idx], iters)  # none at the instance level
             if recrop and iters > 1:  # no init in the gate with recrop (each iteration sees another cloud)
                 out = self._refine_recropped(observe, obs.points[idx], pri[idx], R0[idx], t0[idx],
                                              s0[idx], idx, iters, rot_until)  # fmt: skip
@@ -696,7 +696,7 @@ class Refiner(FrameRefiner):
         iters = self.resolve_iters(iters)
         rot_until = None
         names = [prior] if isinstance(prior, str) else prior
-        if isinstance(names, (list, tuple)) and all(isinstance(c, str) for c in names) and not self.instance:
+        if isinstance(names, (list, tuple)) and all(isinstance(c, str) for c in names):
             B = 1 if np.ndim(R) == 2 else len(R)
             if names and len(names) in (1, B):  # else _prepare_prior names the mismatch
                 rot_until = self._rot_until(list(names) * (B // len(names)), iters)
