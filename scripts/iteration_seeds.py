@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from catre.cli.common import add_rot_iters_arg, rot_iters_of
 from catre.data.priors import load_mean_shapes
 from catre.data.results import read_raw_results
 from catre.eval.plots import evaluate_iterations
 from catre.geometry.symmetry import CATEGORIES
-from catre.model import load_checkpoint, load_pretrained
+from catre.model.pretrained import load_weights
 from catre.pipeline import make_refiner, refine_dataset
+from catre.refiner import get_options
 
 KEYS = {"5deg_2cm": "5°2cm", "2cm": "2cm", "iou_75": "IoU75"}
 CLASS_KEYS = {"5deg": "5°", "10deg_5cm": "10°5cm", "2cm": "2cm"}
@@ -48,22 +48,28 @@ def main() -> None:
     ap.add_argument("--init", required=True, help="its inits (a catre perturb folder)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--draws", type=int, help="point draws per iteration (default: catre refine's)")
-    add_rot_iters_arg(ap)
+    ap.add_argument("--rot-iters", nargs="+", metavar="CAT=K", help="the hold (default: the weights')")
     ap.add_argument("--no-fit-gate", action="store_true")
     ap.add_argument("--priors", help="category priors instead of the bundled ones")
     ap.add_argument("--ckpt", help="a catre checkpoint (default: the shipped weights)")
     ap.add_argument("--out", default="runs/iteration_seeds")
     args = ap.parse_args()
-    model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
+    model, entry = load_weights(ckpt=args.ckpt)
     priors = load_mean_shapes(args.priors) if args.priors else None
     out = Path(args.out)
     overall: dict[str, list[list[float]]] = {k: [] for k in KEYS}
     per_class: dict[str, dict[str, list[list[float]]]] = {c: {k: [] for k in CLASS_KEYS} for c in CATEGORIES}
     draws, rot_iters = None, None
+    hold = None
+    if args.rot_iters:  # CAT=K ... or none
+        pairs = (x.partition("=") for x in args.rot_iters)
+        hold = {} if args.rot_iters == ["none"] else {c: int(k) for c, _, k in pairs}
     for seed in args.seeds:
-        ref = make_refiner("catre", model, seed=seed, draws=args.draws, priors=priors,
-                           fit_gate=not args.no_fit_gate, rot_iters=rot_iters_of(args))  # fmt: skip
-        draws, rot_iters = ref.draws, dict(ref.rot_iters or {})
+        given = {"draws": args.draws, "rot_iters": hold}
+        opts = get_options("refine", seed=seed, fit_gate=not args.no_fit_gate,
+                           **{k: v for k, v in given.items() if v is not None})  # fmt: skip
+        ref = make_refiner("catre", model, opts, entry=entry, priors=priors)
+        draws, rot_iters = ref.options.draws, dict(ref.options.rot_iters or {})
         path = out / f"seed_{seed}"
         refine_dataset(Path(args.data), Path(args.init), path, ref, progress=False, overwrite=True)
         reps = [r.summary() for r in evaluate_iterations(read_raw_results(path))]

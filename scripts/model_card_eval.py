@@ -30,7 +30,7 @@ from catre.data.results import read_raw_results
 from catre.data.synth import generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
-from catre.model import load_checkpoint, load_official, load_pretrained
+from catre.model.pretrained import load_weights
 from catre.pipeline import make_refiner, refine_dataset
 
 KEYS = ("iou_25", "iou_50", "iou_75", "5deg_2cm", "5deg_5cm", "10deg_2cm", "10deg_5cm", "5deg", "2cm")
@@ -52,13 +52,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=8, help="the fit gate again with K point draws (default 8)")
     args = ap.parse_args()
     out = Path(args.out)
-    model = (
-        load_checkpoint(args.ckpt)[0]
-        if args.ckpt
-        else load_official(args.official)
-        if args.official
-        else load_pretrained()
-    )
+    model, entry = load_weights(ckpt=args.ckpt, official=args.official)
     data, init = out / "heldout", out / "init_spd"
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -77,27 +71,29 @@ def main() -> None:
         perturb_dataset(data, "spd", init, seed=0, overwrite=True)
         for name, (method, opts, path) in rows.items():
             tic = time.perf_counter()
-            refine_dataset(data, init, path, make_refiner(method, model, **opts), overwrite=True)  # type: ignore[arg-type]
+            policy = {"entry": entry} if method == "catre" else {}
+            refiner = make_refiner(method, model, **policy, **opts)  # type: ignore[arg-type]
+            refine_dataset(data, init, path, refiner, overwrite=True)
             timings[f"{name}_s"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    plain = make_refiner("catre", model, fit_gate=False, draws=1, rot_iters={})  # the paper's
+    plain = make_refiner("catre", model, "paper", entry=entry)
     rep = refine_dataset(data, init, out / "catre", plain, overwrite=True)
     timings["catre_s"] = time.perf_counter() - tic
     timings["catre_objects_per_s"] = rep.objects_per_s
     # the support-plane ablation (catre refine --remove-plane)
-    plane = make_refiner("catre", model, remove_plane=True, fit_gate=False, draws=1, rot_iters={})
+    plane = make_refiner("catre", model, "paper", entry=entry, remove_plane=True)
     refine_dataset(data, init, out / "catre_plane", plane, overwrite=True)
     # the fit gate (catre refine --fit-gate)
-    gate = make_refiner("catre", model, fit_gate=True, draws=1, rot_iters={})
+    gate = make_refiner("catre", model, entry=entry, fit_gate=True, draws=1, rot_iters={})
     refine_dataset(data, init, out / "catre_gate", gate, overwrite=True)
     if args.draws > 1:  # point draws (catre refine --draws K)
         tic = time.perf_counter()
-        drawn = make_refiner("catre", model, fit_gate=True, draws=args.draws)
+        drawn = make_refiner("catre", model, entry=entry, fit_gate=True, draws=args.draws)
         rep = refine_dataset(data, init, out / f"catre_gate_draws{args.draws}", drawn, overwrite=True)
         timings[f"catre_gate_draws{args.draws}_s"] = time.perf_counter() - tic
         timings[f"catre_gate_draws{args.draws}_objects_per_s"] = rep.objects_per_s
         # the same without catre refine's per-category rotation iterations (--rot-iters none)
-        allrot = make_refiner("catre", model, fit_gate=True, draws=args.draws, rot_iters={})
+        allrot = make_refiner("catre", model, entry=entry, fit_gate=True, draws=args.draws, rot_iters={})
         refine_dataset(data, init, out / f"catre_gate_draws{args.draws}_allrot", allrot, overwrite=True)
 
     table: dict[str, dict] = {}

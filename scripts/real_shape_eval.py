@@ -45,7 +45,7 @@ from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
 from catre.eval.pose import rotation_error_deg, translation_error_cm
 from catre.geometry.symmetry import CATEGORIES, is_symmetric
-from catre.model import load_checkpoint, load_pretrained
+from catre.model.pretrained import load_weights
 from catre.pipeline import make_refiner, refine_dataset
 from catre.train.config import load_config
 
@@ -122,7 +122,7 @@ def main() -> None:
     args = ap.parse_args()
     priors = load_mean_shapes(args.priors) if args.priors else None
     out = Path(args.out)
-    model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
+    model, entry = load_weights(ckpt=args.ckpt)
     held_out = set(load_config("synth_cpu_masks").data.train.synth.exclude_models)
     nocs = Path(args.nocs)
     shapes = [
@@ -191,7 +191,8 @@ def main() -> None:
         for name, (method, opts, short) in methods.items():
             path = out / f"{tag}_{short}"
             tic = time.perf_counter()
-            refiner = make_refiner(method, model, priors=priors, **opts)  # type: ignore[arg-type]
+            policy = {"entry": entry} if method == "catre" else {}
+            refiner = make_refiner(method, model, priors=priors, **policy, **opts)  # type: ignore[arg-type]
             refine_dataset(data, init, path, refiner, progress=False, overwrite=True)
             timings[f"{set_name} {name}_s"] = time.perf_counter() - tic
             raw = read_raw_results(path)

@@ -179,7 +179,7 @@ def test_shipped_weights_load_and_are_checksum_verified(monkeypatch):
 
     from catre.model import pretrained
 
-    ref = catre.Refiner.from_pretrained(precision="bf16")
+    ref = catre.Refiner.from_pretrained(options="fast", precision="bf16")
     assert ref.config.n_obs == 256 and ref.model.ts_head.fc_t.weight.dtype == torch.float32
     name = pretrained.DEFAULT
     bad = replace(pretrained.REGISTRY[name], sha256="0" * 64)

@@ -17,8 +17,7 @@ from _refine_helpers import identity_model
 from catre.data.priors import bundled_prior
 from catre.geometry.rotations import axis_angle_to_matrix, geodesic_angle, mean_rotation, random_rotation
 from catre.pipeline import make_refiner
-from catre.pipeline.refine import CATEGORY_DRAWS
-from catre.refiner import prepare_points
+from catre.refiner import PRESETS, prepare_points
 from test_fit_gate import turning_model
 
 
@@ -97,7 +96,7 @@ def test_each_iteration_sees_draw_zero_and_independent_draws_of_the_given_cloud(
 
 
 def test_with_draws_an_object_does_not_depend_on_its_batch_mates() -> None:
-    ref = catre.Refiner.from_pretrained(draws=3)
+    ref = catre.Refiner.from_pretrained(options="fast", draws=3)
     a, R, t, s = _object(seed=1)
     b, *_ = _object(n=400, seed=2)
     alone = ref.refine(a, "mug", R, t, s)
@@ -140,24 +139,22 @@ def test_draws_is_checked_recorded_and_refused_where_it_cannot_act(tmp_path: Pat
             catre.Refiner(identity_model(), draws=bad)
     with pytest.raises(ValueError, match="draws"):
         make_refiner("icp", identity_model(), draws=2)
-    assert make_refiner("catre", identity_model(), draws=5).draws == 5
-    # dataset refinement: 8 draws at the category level, 1 at the instance level and for baselines
-    assert make_refiner("catre", identity_model()).draws == CATEGORY_DRAWS == 8
-    assert make_refiner("catre", identity_model("catre_instance_256")).draws == 1
-    assert make_refiner("icp", identity_model()).draws == 1
-    assert catre.Refiner(identity_model()).draws == 1  # the class itself, the tracker and the demo: 1
+    assert make_refiner("catre", identity_model(), draws=5).options.draws == 5
+    # dataset refinement (the refine preset): 8 draws at the category level, 1 at the instance level
+    assert make_refiner("catre", identity_model()).options.draws == PRESETS["refine"].draws == 8
+    assert make_refiner("catre", identity_model("catre_instance_256")).options.draws == 1
+    assert catre.Refiner(identity_model()).options.draws == 1  # the class itself (fast), track, demo
     parser = build_parser()
     refine = ["refine", "--data", "d", "--init", "i", "--out", "o"]
-    assert parser.parse_args(refine).draws is None  # the library's default
-    from catre.cli.common import draws_of
+    assert parser.parse_args(refine).draws is None  # the preset's
+    from catre.cli.common import refine_options
 
-    assert draws_of(parser.parse_args(refine)) is None
-    assert draws_of(parser.parse_args([*refine, "--official", "x.pth"])) == 1  # as the reference
-    assert draws_of(parser.parse_args([*refine, "--official", "x.pth", "--draws", "4"])) == 4
+    assert refine_options(parser.parse_args(refine), "refine").draws == 8
+    assert refine_options(parser.parse_args([*refine, "--official", "x.pth"]), "refine").draws == 1  # paper
+    official = parser.parse_args([*refine, "--official", "x.pth", "--draws", "4"])
+    assert refine_options(official, "refine").draws == 4
     for cmd in (refine, ["track", "--data", "d", "--out", "o"], ["demo"]):
         assert parser.parse_args([*cmd, "--draws", "3"]).draws == 3
-    for cmd in (["track", "--data", "d", "--out", "o"], ["demo"]):
-        assert parser.parse_args(cmd).draws == 1
     code = main(["refine", "--data", str(tmp_path), "--init", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--method", "icp", "--draws", "2"])  # fmt: skip
     assert code == 1 and "--draws" in capsys.readouterr().err

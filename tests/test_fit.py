@@ -13,6 +13,7 @@ from catre.data.priors import bundled_prior
 from catre.data.synth import SynthConfig, make_scene, render_frame
 from catre.geometry.fit import fit_score
 from catre.geometry.rotations import axis_angle_to_matrix
+from catre.model.pretrained import load_pretrained
 
 
 def test_a_correct_pose_fits_better_than_a_20_degree_wrong_one() -> None:
@@ -53,7 +54,7 @@ def scene():
 def test_refine_frame_reports_fit_and_survives_leaking_masks(scene) -> None:
     frame, K = scene
     ids, cats, R, t, s = _labels(frame)
-    ref = catre.Refiner.from_pretrained()
+    ref = catre.Refiner.from_pretrained(options="fast")
     leak = MaskNoise(leak=(0.2, 0.2), morph_px=(3, 3))
     masks = np.stack(
         [corrupt_mask(frame.mask, i, leak, np.random.default_rng(i), depth=frame.depth_mm) for i in ids]
@@ -94,18 +95,19 @@ def test_recrop_and_plane_removal_switches(scene) -> None:
     masks = np.stack(
         [corrupt_mask(frame.mask, i, leak, np.random.default_rng(i), depth=frame.depth_mm) for i in ids]
     )
-    ref = catre.Refiner.from_pretrained()
-    base = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
-    plane = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s, remove_plane=True)
-    recrop = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s, recrop=True)
+    model = load_pretrained()
+
+    def refined(**switches: bool) -> catre.FrameRefineResult:
+        ref = catre.Refiner(model, "fast", **switches)
+        return ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
+
+    base, plane, recrop = refined(), refined(remove_plane=True), refined(recrop=True, fit_gate=False)
     for out in (base, plane, recrop):
         assert out.ok.all() and len(out.history) == 4 and np.all(np.isfinite(out.t))
     # without the table's points the cloud changes: fewer valid points, all off the plane
     assert np.all(plane.n_valid < base.n_valid)
     assert not np.allclose(recrop.t, base.t)  # re-cropping changes what later iterations see
-    ref.recrop = True  # the attribute is the default of the call
-    again = ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
-    np.testing.assert_array_equal(again.t, recrop.t)
+    assert not np.allclose(refined(fit_gate=False).t, recrop.t)
 
 
 def test_given_category_priors_replace_the_bundled_ones(scene, tmp_path) -> None:
@@ -116,7 +118,7 @@ def test_given_category_priors_replace_the_bundled_ones(scene, tmp_path) -> None
     ids, cats, R, t, s = _labels(frame)
     t = t + 0.01
     masks = np.stack([frame.mask == i for i in ids])
-    model = catre.Refiner.from_pretrained().model
+    model = load_pretrained()
     base = make_refiner("catre", model).refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
     # the bundled priors given as a file: the same poses, bit for bit
     path = tmp_path / "same.npz"

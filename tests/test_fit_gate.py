@@ -88,8 +88,7 @@ def test_kept_fits_never_decrease(turn: float, start_deg: float, iters: int) -> 
 def test_with_gate_init_a_right_init_is_never_walked_away_from() -> None:
     _, R, t, s, prior = _object()
     obs = (prior[prior[:, 2] < 0.1] * s) @ R.T + t  # on the prior's own points: it fits best at the truth
-    ref = catre.Refiner(turning_model(8.0), fit_gate=True)
-    ref.gate_init = True
+    ref = catre.Refiner(turning_model(8.0), fit_gate=True, gate_init=True)
     for iters in (1, 3):  # iteration 1 competes with the init too
         out = ref.refine(obs, prior, R, t, s, iters=iters)
         assert len(out.history) == iters
@@ -98,20 +97,19 @@ def test_with_gate_init_a_right_init_is_never_walked_away_from() -> None:
         assert out.fit == pytest.approx(fit_score(obs, prior, R, t, s))
     # an init 24° off is left as soon as an iteration fits better
     start = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(24)) @ R
-    ref.model = ref._net = turning_model(-8.0)
-    out = ref.refine(obs, prior, start, t, s, iters=3)
+    back = catre.Refiner(turning_model(-8.0), fit_gate=True, gate_init=True)
+    out = back.refine(obs, prior, start, t, s, iters=3)
     assert [round(_angle(h[0], R)) for h in out.history] == [16, 8, 0]
-    # without the fit gate there is nothing to compete with
-    ref.fit_gate = False
-    assert round(_angle(ref.refine(obs, prior, R, t, s, iters=1).R, R)) == 8
+    # without the fit gate there is nothing to compete with (and gate_init alone is refused)
+    plain = catre.Refiner(turning_model(8.0), fit_gate=False)
+    assert round(_angle(plain.refine(obs, prior, R, t, s, iters=1).R, R)) == 8
 
 
 def test_gate_init_at_the_instance_level_and_with_a_diverging_network() -> None:
     _, R, t, s, prior = _object()
     model_points = prior * s + np.array([0.03, -0.02, 0.05])  # the model's origin is off its box centre
     obs = (model_points[prior[:, 2] < 0.1]) @ R.T + t
-    ref = catre.Refiner(turning_model(8.0, "catre_instance_256"), fit_gate=True)
-    ref.gate_init = True
+    ref = catre.Refiner(turning_model(8.0, "catre_instance_256"), fit_gate=True, gate_init=True)
     out = ref.refine(obs, model_points, R, t, iters=2)
     assert _angle(out.R, R) < 0.1
     np.testing.assert_allclose(out.t, t, atol=1e-5)  # back at the model's origin
@@ -119,14 +117,13 @@ def test_gate_init_at_the_instance_level_and_with_a_diverging_network() -> None:
     broken = identity_model()
     with torch.no_grad():
         broken.ts_head.fc_t.bias.fill_(float("nan"))
-    bad = catre.Refiner(broken, fit_gate=True)
-    bad.gate_init = True
+    bad = catre.Refiner(broken, fit_gate=True, gate_init=True)
     assert np.isnan(bad.refine(obs, "camera", R, t, s, iters=2).t).all()
 
 
 def test_a_per_object_gate_init_holds_for_the_call_only(monkeypatch) -> None:
-    """refine_frame's per-object choice reaches the gate without touching the refiner's
-    attributes (a refiner shared by threads), and only the competing inits are scored."""
+    """refine_frame's per-object choice reaches the gate for this call only (the refiner's options
+    are frozen: a refiner can be shared by threads), and only the competing inits are scored."""
     _, R, t, s, prior = _object()
     H, W = 48, 64
     K = np.array([[60.0, 0, W / 2], [0, 60.0, H / 2], [0, 0, 1]])
@@ -134,16 +131,9 @@ def test_a_per_object_gate_init_holds_for_the_call_only(monkeypatch) -> None:
     masks = np.zeros((2, H, W), bool)
     masks[0, :, : W // 2], masks[1, :, W // 2 :] = True, True
     Rs, ts, ss = np.stack([R, R]), np.stack([t, t]), np.stack([s, s])
-    ref = catre.Refiner(turning_model(8.0), fit_gate=True)
-    seen: list[object] = []
-    forward = ref._net.forward
-
-    def spy(*args, **kwargs):
-        seen.append(ref.gate_init)
-        return forward(*args, **kwargs)
-
-    monkeypatch.setattr(ref._net, "forward", spy)
-    import catre.refiner as refiner_mod
+    ref = catre.Refiner(turning_model(8.0), "track")
+    options = ref.options
+    import catre.refiner.catre as refiner_mod
 
     scored: list[int] = []
     real_fit = refiner_mod.fit_score
@@ -155,8 +145,7 @@ def test_a_per_object_gate_init_holds_for_the_call_only(monkeypatch) -> None:
     monkeypatch.setattr(refiner_mod, "fit_score", counting_fit)
     out = ref.refine_frame(depth, K, masks, ["camera"] * 2, Rs, ts, ss, iters=2, gate_init=[True, False],
                            prior=prior)  # fmt: skip
-    assert seen and all(v is False for v in seen)  # the attribute never changed during the call
-    assert ref.gate_init is False
+    assert ref.options is options and ref.options.gate_init
     assert scored == [2, 2, 1]  # two iterations of both objects, then the one competing init
     assert out.ok.all()
     # the object whose init competed keeps it (a wall fits no better turned); the other turned
@@ -174,19 +163,17 @@ def test_the_gate_at_the_instance_level() -> None:
 
 
 def test_the_switch_defaults_and_is_refused_where_it_cannot_act() -> None:
-    with pytest.raises(ValueError, match="fit_gate"):
-        make_refiner("icp", identity_model(), fit_gate=True)
     ref = make_refiner("catre", identity_model(), fit_gate=True)
-    assert isinstance(ref, catre.Refiner) and ref.fit_gate
-    assert make_refiner("icp", identity_model()).fit_gate is False  # on by default for CATRE only
-    assert make_refiner("catre", identity_model()).fit_gate is True
-    assert make_refiner("catre", identity_model(), fit_gate=False).fit_gate is False
-    assert make_refiner("catre", identity_model(), gate_init=True).gate_init is True
+    assert isinstance(ref, catre.Refiner) and ref.options.fit_gate
+    assert make_refiner("catre", identity_model()).options.fit_gate is True
+    assert make_refiner("catre", identity_model(), fit_gate=False).options.fit_gate is False
+    assert make_refiner("catre", identity_model(), gate_init=True).options.gate_init is True
     with pytest.raises(ValueError, match="gate_init"):
         make_refiner("icp", identity_model(), gate_init=True)
-    for opts in ({"fit_gate": False}, {"recrop": True}):
-        with pytest.raises(ValueError, match="gate_init: needs the fit gate"):
-            make_refiner("catre", identity_model(), gate_init=True, **opts)
+    with pytest.raises(ValueError, match=r"gate_init.*fit_gate"):
+        make_refiner("catre", identity_model(), gate_init=True, fit_gate=False)
+    with pytest.raises(ValueError, match="recrop with fit_gate"):
+        make_refiner("catre", identity_model(), recrop=True)
 
 
 def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys) -> None:
@@ -197,10 +184,15 @@ def test_the_cli_passes_the_switch_and_refuses_it_for_baselines(tmp_path, capsys
     for cmd in (refine, ["track", "--data", "d", "--out", "o"], ["demo"]):
         assert parser.parse_args([*cmd, "--fit-gate"]).fit_gate is True
         assert parser.parse_args([*cmd, "--no-fit-gate"]).fit_gate is False
-        assert parser.parse_args(cmd).fit_gate is None  # default: on for CATRE
+        assert parser.parse_args(cmd).fit_gate is None  # default: the preset's
+    from catre.cli.common import refine_options
+
     track = ["track", "--data", "d", "--out", "o"]
-    assert parser.parse_args(track).gate_init is True  # the tracker's default
-    assert parser.parse_args([*track, "--no-gate-init"]).gate_init is False
+    assert refine_options(parser.parse_args(track), "track").gate_init is True  # the tracker's preset
+    assert refine_options(parser.parse_args([*track, "--no-gate-init"]), "track").gate_init is False
+    assert refine_options(parser.parse_args([*track, "--no-fit-gate"]), "track").gate_init is False
+    recrop = refine_options(parser.parse_args([*refine, "--recrop"]), "refine")
+    assert recrop.recrop and not recrop.fit_gate  # each iteration sees another cloud: no gate
     code = main(["refine", "--data", str(tmp_path), "--init", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--method", "icp", "--fit-gate"])  # fmt: skip
     assert code == 1 and "--fit-gate" in capsys.readouterr().err

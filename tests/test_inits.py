@@ -132,7 +132,7 @@ def test_a_pose_does_not_depend_on_its_batch_mates(data) -> None:
     t = np.stack([o.t for o in objs]) + 0.01
     s = np.stack([o.size for o in objs]) * 1.1
     cats = [o.category for o in objs]
-    ref = catre.Refiner.from_pretrained(seed=5)  # trained weights: the poses move
+    ref = catre.Refiner.from_pretrained(options="fast", seed=5)  # trained weights: the poses move
     full = ref.refine_frame(frame.depth, frame.intrinsics, masks, cats, R, t, s, 2)
     assert np.abs(full.t - t).max() > 1e-3  # the refinement moved the objects
     order = np.arange(len(objs))[::-1]

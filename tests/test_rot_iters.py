@@ -14,7 +14,6 @@ from _refine_helpers import identity_model
 from catre.data.priors import bundled_prior
 from catre.geometry.rotations import geodesic_angle
 from catre.pipeline import make_refiner
-from catre.pipeline.refine import CATEGORY_ROT_ITERS
 from test_fit_gate import turning_model
 
 
@@ -75,17 +74,18 @@ def test_refine_frame_holds_by_category_with_and_without_recrop() -> None:
     depth = np.full((H, W), 0.7, np.float32)
     masks = np.ones((2, H, W), bool)
     R, t, s = np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.7]] * 2), np.array([[0.3, 0.3, 0.3]] * 2)
-    ref = catre.Refiner(turning_model(8.0), fit_gate=False, rot_iters={"camera": 2})
     for recrop in (False, True):
-        out = ref.refine_frame(depth, K, masks, ["camera", "bowl"], R, t, s, iters=3, recrop=recrop)
+        ref = catre.Refiner(turning_model(8.0), fit_gate=False, rot_iters={"camera": 2}, recrop=recrop)
+        out = ref.refine_frame(depth, K, masks, ["camera", "bowl"], R, t, s, iters=3)
         assert out.ok.all()
         assert _degrees(out.history, 0, R[0]) == [8, 16, 16]
         assert _degrees(out.history, 1, R[1]) == [8, 16, 24]
 
 
 def test_rot_iters_is_checked_defaulted_and_refused_where_it_cannot_act() -> None:
-    from catre.cli.common import rot_iters_of
+    from catre.cli.common import refine_options
     from catre.cli.main import build_parser
+    from catre.model.pretrained import get_entry
 
     for bad, what in (({"cat": 1}, "unknown"), ({"camera": -1}, "camera"), ({"camera": 1.5}, "camera"),
                       (["camera"], "map")):  # fmt: skip
@@ -95,19 +95,22 @@ def test_rot_iters_is_checked_defaulted_and_refused_where_it_cannot_act() -> Non
         catre.Refiner(identity_model("catre_instance_256"), rot_iters={"camera": 1})
     with pytest.raises(ValueError, match="rot_iters"):
         make_refiner("icp", identity_model(), rot_iters={"camera": 1})
-    assert catre.Refiner(identity_model()).rot_iters is None  # the class itself: every iteration
-    assert make_refiner("catre", identity_model()).rot_iters == dict(CATEGORY_ROT_ITERS) == {"camera": 2}
-    assert make_refiner("catre", identity_model(), rot_iters={}).rot_iters == {}
-    assert make_refiner("catre", identity_model("catre_instance_256")).rot_iters == {}
-    assert make_refiner("icp", identity_model()).rot_iters is None
+    assert catre.Refiner(identity_model()).options.rot_iters == {}  # the class itself: every iteration
+    # the hold belongs to the shipped weights' registry entry: other weights get none unless asked
+    entry = get_entry("catre_synth_256")
+    assert make_refiner("catre", identity_model(), entry=entry).options.rot_iters == {"camera": 2}
+    assert make_refiner("catre", identity_model()).options.rot_iters == {}
+    assert make_refiner("catre", identity_model(), rot_iters={}, entry=entry).options.rot_iters == {}
+    assert make_refiner("catre", identity_model("catre_instance_256")).options.rot_iters == {}
     parser = build_parser()
     refine = ["refine", "--data", "d", "--init", "i", "--out", "o"]
-    assert rot_iters_of(parser.parse_args(refine)) is None  # the library's default
-    assert rot_iters_of(parser.parse_args([*refine, "--official", "x.pth"])) == {}  # as the reference
-    assert rot_iters_of(parser.parse_args([*refine, "--rot-iters", "none"])) == {}
-    assert rot_iters_of(parser.parse_args([*refine, "--rot-iters", "camera=1", "mug=3"])) == {
-        "camera": 1,
-        "mug": 3,
-    }
+
+    def hold(*args: str) -> object:
+        return refine_options(parser.parse_args([*refine, *args]), "refine").rot_iters
+
+    assert hold() is None  # the weights' own
+    assert hold("--official", "x.pth") == {}  # the paper preset: as the reference
+    assert hold("--rot-iters", "none") == {}
+    assert hold("--rot-iters", "camera=1", "mug=3") == {"camera": 1, "mug": 3}
     with pytest.raises(ValueError, match="--rot-iters"):
-        rot_iters_of(parser.parse_args([*refine, "--rot-iters", "camera"]))
+        hold("--rot-iters", "camera")

@@ -117,14 +117,13 @@ def test_the_previous_estimate_competes_in_the_fit_gate(sequence: Path) -> None:
     masks = {o.inst_id: f0.mask == o.inst_id for o in f0.objects}
     cats = {o.inst_id: o.category for o in f0.objects}
     gt = {o.inst_id: (o.R, o.t, o.size) for o in f0.objects}
-    ref = catre.Refiner(turning_model(8.0), fit_gate=True)  # turns 8° whatever it sees
     err = {}
-    for hold in (True, False):
-        tr = Tracker(ref, iters=2, gate_init=hold)
+    for hold in (True, False):  # the track preset, and the same without the init in the gate
+        ref = catre.Refiner(turning_model(8.0), "track", gate_init=hold)  # turns 8° whatever it sees
+        tr = Tracker(ref, iters=2)
         for frame in range(3):  # a still scene: the right pose stays right
             out = tr.step(frame, f0.depth, f0.intrinsics, masks, cats, gt if frame == 0 else None)
         err[hold] = {k: np.degrees(geodesic_angle(u.R, gt[k][0])) for k, u in out.items()}
-    assert ref.gate_init is False  # the tracker's choice did not stick to the refiner
     assert all(round(e) == 24 for e in err[False].values())  # 8° a frame: iteration 1 always kept
     # frame 0 refines its supplied init as a single shot would (8°); then the pose holds
     assert all(round(e) == 8 for e in err[True].values()), err
@@ -154,9 +153,10 @@ def test_track_cli(sequence: Path, tmp_path: Path, capsys) -> None:
     assert len(list(out.glob("results_*.pkl"))) == N_FRAMES
     m = json.loads((out / "tracking_metrics.json").read_text())
     assert {"miou", "rot_err_deg", "trans_err_cm", "acc_5deg_5cm", "per_class", "hz"} <= set(m)
-    assert m["fit_gate"] is True and m["gate_init"] is True  # the tracker's defaults, recorded
+    opts = m["refiner"]  # the track preset, recorded as resolved
+    assert opts["fit_gate"] is True and opts["gate_init"] is True and opts["draws"] == 1
+    assert opts["rot_iters"] == {} and opts["weights"] is None  # random weights: no registry policy
     assert m["motion"] == "camera" and 0 <= m["predicted_updates"] <= m["n_frames"]
-    assert m["draws"] == 1  # the tracker's default: one point draw per iteration
 
 
 # ----------------------------------------------------------------------------- eval tracking, --init

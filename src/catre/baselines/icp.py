@@ -25,7 +25,7 @@ install it when it is missing.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -176,6 +176,17 @@ def icp_refine(
     return IcpResult(Q @ R, c * (Q @ t) + u, c * s, float(res.fitness), float(res.inlier_rmse))
 
 
+def _frame_switches(recrop: bool, remove_plane: bool, priors: Mapping[str, np.ndarray] | None,
+                    instance: bool) -> tuple[bool, bool, dict[str, np.ndarray] | None]:  # fmt: skip
+    """The front end's switches checked: real bools, no category priors at the instance level."""
+    for name, v in (("recrop", recrop), ("remove_plane", remove_plane)):
+        if not isinstance(v, bool):
+            raise ValueError(f"{name} must be True or False, got {v!r}")
+    if priors is not None and instance:
+        raise ValueError("priors: category priors do not apply to an instance-level refiner")
+    return recrop, remove_plane, None if priors is None else dict(priors)
+
+
 class IcpRefiner(FrameRefiner):
     """ICP (:func:`icp_refine`) per object, behind :class:`~catre.refiner.FrameRefiner`.
 
@@ -188,6 +199,8 @@ class IcpRefiner(FrameRefiner):
             object's own model points in metres (any origin), ``s`` is omitted, as for an
             instance-level :class:`~catre.Refiner` (with ``method="plane"``: point-to-plane ICP
             against the CAD model).
+        recrop, remove_plane, priors: the frame front end's switches
+            (:class:`~catre.refiner.FrameRefiner`), as CATRE's.
 
     :meth:`refine` returns one history entry (ICP runs to convergence, it has no iterations to
     report); ``iters`` is accepted and ignored. A degenerate ICP transform keeps the init.
@@ -204,6 +217,9 @@ class IcpRefiner(FrameRefiner):
         n_prior: int | None = None,
         seed: int = 0,
         instance: bool = False,
+        recrop: bool = False,
+        remove_plane: bool = False,
+        priors: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         require_open3d()
         if method not in ICP_METHODS:
@@ -223,6 +239,8 @@ class IcpRefiner(FrameRefiner):
         self.instance = bool(instance)
         if self.instance and method == "point-scale":
             raise ValueError("method='point-scale' rescales the prior; an instance model's size is fixed")
+        switches = _frame_switches(recrop, remove_plane, priors, self.instance)
+        self.recrop, self.remove_plane, self.priors = switches
 
     def refine(
         self,
@@ -241,14 +259,14 @@ class IcpRefiner(FrameRefiner):
         R0, t0, s0, single = check_pose(R, t, s)
         B = len(R0)
         obs = prepare_points(points, B, single, self.n_obs, self.seed)
-        pri = self._prepare_prior(prior, B)
+        pri = self.prepare_prior(prior, B)
         return self._run(obs, pri, R0, t0, s0, single)
 
     def _refine_instance(
         self, points: ArrayLike, model_points: ArrayLike, R: ArrayLike, t: ArrayLike
     ) -> RefineResult:
         # The model, centred on its box and divided by it, is a side-1 prior posed at the box centre.
-        obs, models, centre, size, R0, t_box, single = self._instance_inputs(points, model_points, R, t)
+        obs, models, centre, size, R0, t_box, single = self.instance_inputs(points, model_points, R, t)
         B = len(R0)
         pri = (models - centre[:, None]) / size[:, None]
         out = self._run(obs, pri, R0, t_box, size, single)
@@ -279,8 +297,10 @@ class NoRefiner(FrameRefiner):
 
     name = "none"
 
-    def __init__(self, n_obs: int = 1024, seed: int = 0) -> None:
+    def __init__(self, n_obs: int = 1024, seed: int = 0, *, recrop: bool = False, remove_plane: bool = False,
+                 priors: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
         self.n_obs, self.n_prior, self.seed, self.iters = int(n_obs), None, int(seed), 1
+        self.recrop, self.remove_plane, self.priors = _frame_switches(recrop, remove_plane, priors, False)
 
     def refine(
         self,

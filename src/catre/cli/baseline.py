@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     opts = icp_options(args) if args.baseline == "icp" else {}
     if opts and opts["icp_max_iter"] < 1:  # type: ignore[operator]
         raise ValueError(f"--max-iter must be >= 1, got {opts['icp_max_iter']}")
-    model = load_model(args) if args.baseline == "icp" and args.n_points is None else None
+    model = load_model(args)[0] if args.baseline == "icp" and args.n_points is None else None
     refiner = make_refiner(args.baseline, model, seed=args.seed, n_obs=args.n_points, **opts)  # type: ignore[arg-type]
     rep = refine_dataset(
         args.data, args.init, args.out, refiner, progress=not args.no_progress, overwrite=args.overwrite

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from .common import load_model
 
     try:
-        net = load_model(args)
+        net = load_model(args)[0]
         named = args.pretrained or "shipped"
         weights = args.ckpt or args.official or ("random" if args.random_weights else named)
     except ValueError as exc:  # no shipped weights in this version: time random weights instead

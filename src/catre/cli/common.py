@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from catre.model.catre import CATRE
-
 if TYPE_CHECKING:
+    from catre.model.catre import CATRE
+    from catre.model.pretrained import PretrainedEntry
     from catre.pipeline import RefineReport
+    from catre.refiner import RefineOptions
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
@@ -25,25 +26,23 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--config", default="catre", help="model config for --random-weights (default: catre)")
 
 
-def load_model(args: argparse.Namespace) -> CATRE:
-    """The network chosen by :func:`add_model_args`'s options."""
-    from catre.model import build_model, load_checkpoint, load_official, load_pretrained
+def load_model(args: argparse.Namespace) -> tuple[CATRE, PretrainedEntry | None]:
+    """The network chosen by :func:`add_model_args`'s options and its registry entry (None for a
+    file of the user's or random weights: no weight-specific policy applies to them)."""
+    from catre.model.pretrained import load_weights
 
-    if getattr(args, "ckpt", None):
-        return load_checkpoint(args.ckpt)[0]
-    if getattr(args, "official", None):
-        return load_official(args.official)
-    if getattr(args, "random_weights", False):
-        return build_model(args.config).eval()
-    return load_pretrained(getattr(args, "pretrained", None))
+    return load_weights(
+        ckpt=getattr(args, "ckpt", None),
+        official=getattr(args, "official", None),
+        random_config=args.config if getattr(args, "random_weights", False) else None,
+        pretrained=getattr(args, "pretrained", None),
+    )
 
 
 def add_icp_args(p: argparse.ArgumentParser, prefix: str = "icp-") -> None:
     """The ICP baseline's options (:class:`catre.baselines.IcpRefiner`), as ``--{prefix}method``
     etc. (``catre refine``: ``--icp-method``; ``catre baseline icp``: ``--method``); the parsed
     values are ``args.icp_method``, ``icp_max_iter``, ``icp_direction``, ``icp_max_distance``."""
-    from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
-
     g = p.add_argument_group("ICP (needs Open3D)")
     g.add_argument(
         f"--{prefix}method",
@@ -103,56 +102,70 @@ def load_priors_arg(args: argparse.Namespace) -> dict[str, object] | None:
     return load_mean_shapes(args.priors)
 
 
-def add_fit_gate_arg(p: argparse.ArgumentParser) -> None:
-    """``--fit-gate`` / ``--no-fit-gate``: :attr:`catre.Refiner.fit_gate` (CATRE only)."""
-    p.add_argument(
+#: catre.baselines.icp's ICP_METHODS and ICP_DIRECTIONS, spelled out so that parsing arguments
+#: imports no torch (tests/test_options.py checks that they agree)
+ICP_METHODS: tuple[str, ...] = ("point", "plane", "point-scale")
+ICP_DIRECTIONS: tuple[str, ...] = ("scene-to-prior", "prior-to-scene")
+
+#: catre.refiner.PRESETS's names, spelled out so that parsing arguments imports no torch
+#: (tests/test_options.py checks that they agree)
+PRESET_NAMES: tuple[str, ...] = ("paper", "refine", "fast", "track")
+
+
+def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = False) -> None:
+    """``--preset`` and the option flags that override single fields of it
+    (:class:`catre.refiner.RefineOptions`); each flag's default is the preset's."""
+    g = p.add_argument_group("refinement options (CATRE; default: the preset's)")
+    g.add_argument(
+        "--preset",
+        choices=PRESET_NAMES,
+        default=None,
+        help=f"named options (catre.refiner.PRESETS; default {default}, paper with --official): paper = the "
+        "reference (last iteration, one draw, every rotation); refine = fit gate, 8 point draws, the "
+        "weights' rotation hold; fast = fit gate, one draw; track = fit gate with the previous estimate",
+    )
+    g.add_argument(
         "--fit-gate",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="keep an iteration's estimate only when its fit score beats the kept one's "
-        "(catre.Refiner.fit_gate; default on for CATRE, off with --official; --no-fit-gate: the last "
-        "iteration, as the reference implementation)",
+        help="keep an iteration's estimate only when its fit score beats the kept one's; --no-fit-gate: "
+        "the last iteration, as the reference implementation (off by itself with --recrop)",
     )
-
-
-def add_draws_arg(p: argparse.ArgumentParser, default: int | None = 1) -> None:
-    """``--draws K``: :attr:`catre.Refiner.draws` (CATRE only); ``default`` None: the library's
-    (:func:`catre.pipeline.make_refiner`)."""
-    what = (
-        "8 at the category level, 1 at the instance level and with --official"
-        if default is None
-        else f"{default}"
-    )
-    p.add_argument(
+    g.add_argument(
         "--draws",
         type=int,
-        default=default,
+        default=None,
         metavar="K",
-        help="average the network's outputs over K independent point draws of each observed cloud "
-        f"at every iteration (catre.Refiner.draws; default {what}; 1 is the paper's; K times the "
-        "network's work)",
+        help="average the network's outputs over K independent point draws of each observed cloud at "
+        "every iteration (1 is the paper's; K times the network's work)",
     )
-
-
-def add_rot_iters_arg(p: argparse.ArgumentParser) -> None:
-    """``--rot-iters CAT=K ... | none``: :attr:`catre.Refiner.rot_iters` (CATRE only; default the
-    library's, :data:`catre.pipeline.refine.CATEGORY_ROT_ITERS`)."""
-    p.add_argument(
+    g.add_argument(
         "--rot-iters",
         nargs="+",
         metavar="CAT=K",
         help="the iterations whose rotation a category takes; later ones refine only its translation "
-        "and size (catre.Refiner.rot_iters; default camera=2 at the category level, none with "
-        "--official; 'none': every iteration, the paper's)",
+        "and size ('none': every iteration, the paper's; default: the weights' own, camera=2 for the "
+        "shipped catre_synth_256)",
+    )
+    if gate_init:
+        g.add_argument(
+            "--gate-init",
+            action=argparse.BooleanOptionalAction,
+            default=None,
+            help="with the fit gate, a tracked object's previous estimate competes too: it is kept until "
+            "an iteration fits better",
+        )
+    g.add_argument(
+        "--precision",
+        choices=("fp32", "bf16", "auto"),
+        default=None,
+        help="fp32, bf16 (a bf16 network copy) or auto (bf16 where the CPU / GPU computes it natively)",
     )
 
 
-def rot_iters_of(args: argparse.Namespace) -> dict[str, int] | None:
-    """``--rot-iters`` parsed: ``{}`` for ``none`` or with ``--official`` (the reference's
-    behaviour), None when not given (the library's default)."""
-    given = getattr(args, "rot_iters", None)
+def _rot_iters(given: list[str] | None) -> dict[str, int] | None:
     if given is None:
-        return {} if getattr(args, "official", None) else None
+        return None
     if [g.lower() for g in given] == ["none"]:
         return {}
     out: dict[str, int] = {}
@@ -164,31 +177,35 @@ def rot_iters_of(args: argparse.Namespace) -> dict[str, int] | None:
     return out
 
 
-def add_gate_init_arg(p: argparse.ArgumentParser, default: bool) -> None:
-    """``--gate-init`` / ``--no-gate-init``: :attr:`catre.Refiner.gate_init` (with the fit gate)."""
-    p.add_argument(
-        "--gate-init",
-        action=argparse.BooleanOptionalAction,
-        default=default,
-        help="with the fit gate, the init competes too: it is kept until an iteration fits better "
-        f"(catre.Refiner.gate_init; default {'on' if default else 'off'})",
-    )
+def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
+    """The :class:`~catre.refiner.RefineOptions` of the command line, built once: ``--preset`` (else
+    ``default``, or ``paper`` with ``--official``) with every given flag applied; ``--recrop``
+    turns the fit gate off unless ``--fit-gate`` is given (each iteration sees another cloud)."""
+    from catre.refiner.options import get_options
+
+    preset = args.preset or ("paper" if getattr(args, "official", None) else default)
+    flags = {
+        "fit_gate": args.fit_gate,
+        "draws": args.draws,
+        "rot_iters": _rot_iters(args.rot_iters),
+        "gate_init": getattr(args, "gate_init", None),
+        "precision": args.precision,
+        "seed": getattr(args, "seed", None),
+        "recrop": True if getattr(args, "recrop", False) else None,
+        "remove_plane": True if getattr(args, "remove_plane", False) else None,
+    }
+    if flags["recrop"] and flags["fit_gate"] is None:
+        flags["fit_gate"] = False
+    if flags["gate_init"] is None and flags["fit_gate"] is False:
+        flags["gate_init"] = False
+    return get_options(preset, **{k: v for k, v in flags.items() if v is not None})
 
 
-def fit_gate_of(args: argparse.Namespace) -> bool:
-    """``--fit-gate`` resolved: on unless ``--no-fit-gate``, or ``--official`` without
-    ``--fit-gate`` (the released weights run as the reference does, to reproduce its numbers)."""
-    if args.fit_gate is not None:
-        return bool(args.fit_gate)
-    return not getattr(args, "official", None)
-
-
-def draws_of(args: argparse.Namespace) -> int | None:
-    """``--draws`` resolved: as given, else 1 with ``--official`` (the released weights run as the
-    reference does), else None (the library's default, :func:`catre.pipeline.make_refiner`)."""
-    if args.draws is not None:
-        return int(args.draws)
-    return 1 if getattr(args, "official", None) else None
+def catre_flags_given(args: argparse.Namespace) -> list[str]:
+    """The CATRE-only flags given on the command line (refused with a baseline method)."""
+    names = {"preset": "--preset", "fit_gate": "--fit-gate", "draws": "--draws", "rot_iters": "--rot-iters",
+             "gate_init": "--gate-init", "precision": "--precision"}  # fmt: skip
+    return [flag for k, flag in names.items() if getattr(args, k, None) is not None]
 
 
 def icp_options(args: argparse.Namespace) -> dict[str, object]:

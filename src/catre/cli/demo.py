@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_draws_arg, add_fit_gate_arg, add_model_args, add_observation_args, fit_gate_of
+from .common import add_model_args, add_observation_args, add_refine_args, refine_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -28,34 +28,35 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the scene and of the perturbation")
     p.add_argument("--out", default="demo.png", help="output image (default demo.png)")
     p.add_argument("--iters", type=int, default=None, help="refinement iterations (default: the model's)")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--clouds", metavar="PNG", help="also plot the focalized clouds of the first object")
     add_model_args(p)
     add_observation_args(p)
-    add_fit_gate_arg(p)
-    add_draws_arg(p)
+    add_refine_args(p, default="fast")
     p.set_defaults(func=run)
 
 
-def demo_model(args: argparse.Namespace) -> tuple[Any, str]:
-    """The network chosen by the model options and a one-word description of its weights.
+def demo_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
+    """The network chosen by the model options, its registry entry and a one-word description of
+    its weights.
 
     Without an option it is the shipped model; while no weights are shipped, that is said in one
     line and the demo falls back to random weights so that the command still runs end to end.
     """
     from catre.model import build_model, load_pretrained
+    from catre.model.pretrained import get_entry
 
     from .common import load_model
 
     if args.ckpt or args.official or args.random_weights or args.pretrained:
         kinds = (("checkpoint", args.ckpt), ("official", args.official), ("random", args.random_weights))
         kind = next((k for k, v in kinds if v), args.pretrained)
-        return load_model(args), kind
+        return (*load_model(args), kind)
     try:
-        return load_pretrained(), "shipped"
+        entry = get_entry()
+        return load_pretrained(entry.name), entry, "shipped"
     except ValueError as exc:
         print(f"note: {exc}; using random weights (--random-weights) for this demo")
-        return build_model(args.config).eval(), "random"
+        return build_model(args.config).eval(), None, "random"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,10 +68,8 @@ def run(args: argparse.Namespace) -> int:
 
     if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise ValueError(f"--out must name a .png or .jpg image, got {args.out!r}")
-    model, kind = demo_model(args)
-    ref = catre.Refiner(model, precision=args.precision, seed=args.seed, fit_gate=fit_gate_of(args),
-                        draws=args.draws)  # fmt: skip
-    ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
+    model, entry, kind = demo_model(args)
+    ref = catre.Refiner(model, refine_options(args, "fast"), entry=entry)
     rep = run_demo(ref, scene=args.scene, seed=args.seed, categories=args.category, iters=args.iters)
     out = rep.result
     names = rep.names
@@ -78,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         f"catre {catre.__version__} demo: scene {args.scene} (seed {args.seed}), "
         f"{len(names)} of {rep.n_gt} objects detected, "
         f"weights: {kind}, N_o={ref.config.n_obs}, "
-        f"{ref.model.num_parameters():,} parameters, {len(out.history)} iterations, {args.precision}, "
+        f"{ref.model.num_parameters():,} parameters, {len(out.history)} iterations, {ref.precision}, "
         f"{torch.get_num_threads()} threads"
     )
     print("initial poses: ground truth perturbed with the SPD error profile (catre.data.perturb)")

@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
     from catre.model.export import export_step
 
     fmt = args.format or ("onnx" if args.out.endswith(".onnx") else "pt2")
-    net = load_model(args)
+    net = load_model(args)[0]
     path = export_step(net, args.out, fmt=fmt)
     print(
         f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): inputs obs (B, {net.config.n_obs}, 3), "

@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    from catre.data.perturb import BOP_PROFILES, PROFILE_NAMES
+#: catre.data.perturb's profile names, spelled out so that parsing arguments imports no torch
+#: (tests/test_options.py checks that they agree)
+PROFILE_NAMES: tuple[str, ...] = ("gt-noise", "nocs", "spd", "dualposenet")
+BOP_PROFILES: tuple[str, ...] = ("posecnn",)
 
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "perturb",
         help="turn ground truth into an init-pose file (gt + noise, or NOCS/SPD/DualPoseNet-like)",

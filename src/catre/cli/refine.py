@@ -11,18 +11,15 @@ from __future__ import annotations
 import argparse
 
 from .common import (
-    add_draws_arg,
-    add_fit_gate_arg,
     add_icp_args,
     add_model_args,
     add_observation_args,
     add_priors_arg,
-    add_rot_iters_arg,
-    draws_of,
-    fit_gate_of,
+    add_refine_args,
+    catre_flags_given,
     load_priors_arg,
     print_refine_report,
-    rot_iters_of,
+    refine_options,
 )
 
 
@@ -47,12 +44,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="catre (default), the ICP baseline, or none (the inits unchanged); all on the same inputs",
     )
     p.add_argument("--iters", type=int, default=None, help="iterations (default: the model's, 4)")
-    p.add_argument(
-        "--precision",
-        choices=("fp32", "bf16"),
-        default="fp32",
-        help="fp32 (default) or bf16 (a bf16 copy of the network; poses within 0.1 deg / 0.2 mm of fp32)",
-    )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save N annotated frames in OUT/vis")
     p.add_argument("--seed", type=int, default=0, help="seed of the point sampling (default 0)")
@@ -86,9 +77,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="category of an obj_id (bottle, bowl, camera, can, laptop, mug); needed by --prior category",
     )
     add_observation_args(p)
-    add_fit_gate_arg(p)
-    add_draws_arg(p, default=None)
-    add_rot_iters_arg(p)
+    add_refine_args(p, default="the weights' recommended one: refine for catre_synth_256, fast (instance)")
     add_priors_arg(p)
     add_icp_args(p)
     add_model_args(p)
@@ -118,24 +107,22 @@ def run(args: argparse.Namespace) -> int:
                 "one with `catre train synth_cpu_instance_box` and pass it with --ckpt"
             )
         args.pretrained = "catre_instance"
-    model = load_model(args)
-    switches = {"recrop": args.recrop, "remove_plane": args.remove_plane, **icp_options(args)}
-    if args.method == "catre":
-        switches["fit_gate"] = fit_gate_of(args)
-        switches["draws"] = draws_of(args)
-        switches["rot_iters"] = rot_iters_of(args)
-    elif args.fit_gate:
-        raise ValueError(f"--fit-gate: gates CATRE's iterations; --method {args.method} has none")
-    elif args.draws not in (None, 1):
-        raise ValueError(f"--draws: averages CATRE's network outputs; --method {args.method} has none")
-    elif rot_iters_of(args):
-        raise ValueError(f"--rot-iters: holds CATRE's rotation updates; --method {args.method} has none")
+    model, entry = load_model(args)
     if args.priors is not None and args.format == "bop" and args.prior != "category":
         raise ValueError("--priors: category priors; with --format bop only for --prior category")
-    switches["priors"] = load_priors_arg(args)
-    refiner = make_refiner(
-        args.method, model, device=args.device, precision=args.precision, seed=args.seed, **switches
-    )
+    priors = load_priors_arg(args)
+    if args.method == "catre":
+        from catre.pipeline.refine import default_preset
+
+        options = refine_options(args, default_preset(model, entry))
+        refiner = make_refiner("catre", model, options, entry=entry, device=args.device, priors=priors)
+    else:
+        given = catre_flags_given(args)
+        if given:
+            raise ValueError(f"{', '.join(given)}: CATRE options; --method {args.method} does not take them")
+        refiner = make_refiner(args.method, model, seed=args.seed, recrop=args.recrop,
+                               remove_plane=args.remove_plane, priors=priors,
+                               **icp_options(args))  # fmt: skip
     common = {
         "iters": args.iters,
         "vis": args.vis,

@@ -6,14 +6,12 @@ from __future__ import annotations
 import argparse
 
 from .common import (
-    add_draws_arg,
-    add_fit_gate_arg,
-    add_gate_init_arg,
     add_model_args,
     add_observation_args,
     add_priors_arg,
-    fit_gate_of,
+    add_refine_args,
     load_priors_arg,
+    refine_options,
 )
 
 
@@ -55,21 +53,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "depth images registered) before refining it, except objects whose depth did not follow it; "
         "none: refine the previous estimate as it is (the paper's protocol)",
     )
-    p.add_argument(
-        "--precision",
-        choices=("fp32", "bf16"),
-        default="fp32",
-        help="fp32 (default) or bf16 (a bf16 network copy)",
-    )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--vis", type=int, default=0, metavar="N", help="save the first N frames annotated")
     p.add_argument("--overwrite", action="store_true", help="replace the results already in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_model_args(p)
     add_observation_args(p)
-    add_fit_gate_arg(p)
-    add_gate_init_arg(p, default=True)
-    add_draws_arg(p)
+    add_refine_args(p, default="track", gate_init=True)
     add_priors_arg(p)
     p.set_defaults(func=run)
 
@@ -83,14 +73,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
-    ref = catre.Refiner(load_model(args), device=args.device, precision=args.precision, seed=args.seed,
-                        fit_gate=fit_gate_of(args), draws=args.draws)  # fmt: skip
-    ref.recrop, ref.remove_plane = args.recrop, args.remove_plane
-    ref.priors = load_priors_arg(args)
+    model, entry = load_model(args)
+    options = refine_options(args, "track")
+    ref = catre.Refiner(model, options, device=args.device, priors=load_priors_arg(args), entry=entry)
     rep = track_sequences(args.data, args.out, ref, init=args.init, jitter=args.jitter, iters=args.iters,
                           seed=args.seed, max_step=args.max_step, min_points=args.min_points, vis=args.vis,
                           progress=not args.no_progress, overwrite=args.overwrite,
-                          gate_init=args.gate_init, motion=args.motion)  # fmt: skip
+                          motion=args.motion)  # fmt: skip
     print(
         f"tracked {rep.sequences} sequence(s), {rep.frames} frames, {rep.updates} object updates "
         f"({rep.reinits} (re-)initialisations, {rep.lost} lost) -> {rep.out}"

@@ -36,6 +36,7 @@ __all__ = [
     "matrix_to_rot6d",
     "matrix_to_rot6d_np",
     "mean_rotation",
+    "mean_rotation_torch",
     "perturb_rotation",
     "project_to_so3",
     "random_rotation",
@@ -354,6 +355,24 @@ def mean_rotation(R: np.ndarray) -> np.ndarray:
     if ok.any():
         out[ok] = project_to_so3(M[ok])
     return out
+
+
+def mean_rotation_torch(R: torch.Tensor) -> torch.Tensor:
+    """Torch twin of :func:`mean_rotation` on ``R``'s device: ``R: (D, ..., 3, 3)`` -> ``(..., 3, 3)``
+    in ``R``'s dtype (mean and SVD in float64). Means with a non-finite entry are all NaN."""
+    if R.ndim < 3 or R.shape[0] == 0 or R.shape[-2:] != (3, 3):
+        raise ValueError(f"R must have shape (D, ..., 3, 3) with D >= 1, got {tuple(R.shape)}")
+    M = R.double().mean(dim=0)
+    ok = torch.isfinite(M).all(dim=-1).all(dim=-1)
+    out = torch.full_like(M, float("nan"))
+    if bool(ok.any()):
+        U, _, Vt = torch.linalg.svd(M[ok])
+        d = torch.sign(torch.linalg.det(U @ Vt))
+        d = torch.where(d == 0, torch.ones_like(d), d)
+        U = U.clone()
+        U[..., :, 2] *= d[..., None]
+        out[ok] = U @ Vt
+    return out.to(R.dtype)
 
 
 def is_rotation(R: np.ndarray, atol: float = 1e-6) -> np.ndarray:

@@ -46,7 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..refiner import FrameRefiner
+from ..refiner import FrameRefiner, Refiner
 from .refine import RefineReport, refine_inits
 
 __all__ = ["AddReport", "BopEvalReport", "evaluate_add", "evaluate_bop", "parse_categories", "refine_bop"]
@@ -142,7 +142,7 @@ def refine_bop(
         )
     if not refiner.instance and prior == "box":
         raise ValueError("prior='box' needs an instance-level box-prior model (catre_instance_box)")
-    kind = getattr(getattr(refiner, "config", None), "instance_prior", "fps")  # ICP: the model itself
+    kind = refiner.config.instance_prior if isinstance(refiner, Refiner) else "fps"  # ICP: the model itself
     if refiner.instance and (prior == "box") != (kind == "box"):
         have = "the box-corner prior" if kind == "box" else "the FPS prior (--prior instance)"
         raise ValueError(f"prior={prior!r}: the model was trained with {have}")
@@ -174,8 +174,8 @@ def refine_bop(
         priors = None
     out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
-                       device=str(getattr(refiner, "device", "cpu")),
-                       precision=str(getattr(refiner, "precision", "fp32")))  # fmt: skip
+                       device=refiner.settings()["device"],
+                       precision=refiner.settings()["precision"])  # fmt: skip
 
     scenes: dict[int, Any] = {}
     read_report = ReadReport()
@@ -248,6 +248,7 @@ def refine_bop(
         "iters": iters,
         "n_obs": refiner.n_obs,
         "n_prior": n_prior,
+        "refiner": refiner.settings(),
         "precision": rep.precision,
         "device": rep.device,
         "seed": refiner.seed,

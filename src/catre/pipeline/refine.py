@@ -33,13 +33,11 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
 
 from ..baselines import IcpRefiner, NoRefiner
-from ..checks import check_count
 from ..data.inits import (
     InitFrame,
     init_masks,
@@ -53,12 +51,14 @@ from ..data.inits import (
 from ..data.observation import FailReason
 from ..data.types import Frame
 from ..model.catre import CATRE
-from ..refiner import FrameRefiner, FrameRefineResult, Refiner, check_rot_iters
+from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
+from ..refiner import FrameRefiner, FrameRefineResult, RefineOptions, Refiner, get_options
 
 __all__ = [
     "METHODS",
     "FrameOutcome",
     "RefineReport",
+    "default_preset",
     "make_refiner",
     "refine_dataset",
     "refine_inits",
@@ -68,127 +68,75 @@ Method = Literal["catre", "icp", "none"]
 METHODS: tuple[str, ...] = ("catre", "icp", "none")
 
 
-#: Point draws per iteration of a category-level CATRE built here (:attr:`catre.Refiner.draws`):
-#: dataset refinement is accuracy first. Measured (MODEL_CARD.md, "Point draws"): 8 draws raise
-#: 5°2cm by 0.7-1.7 points on every real-shape mask set and 1.7 on the held-out synthetic set, at
-#: 6-7x the time per object on a 2-core CPU. The instance level keeps 1 (ADD(-S) 0.1d -0.4 / -0.7),
-#: and so do catre.Refiner itself, the tracker and the demo (speed first).
-CATEGORY_DRAWS = 8
-
-#: Rotation iterations per category of a category-level CATRE built here
-#: (:attr:`catre.Refiner.rot_iters`): the camera's rotation takes the first 2 of the 4 iterations,
-#: then only its translation and size are refined. Measured (MODEL_CARD.md, "Iterations over point
-#: seeds, and the camera's rotation hold"): with the shipped weights the camera's 5° accuracy falls
-#: with every iteration after the second (the network walks away from a right rotation) while its
-#: 10° accuracy stops rising there; real-shape 5°2cm + 0.4 to + 0.6 (bundled priors), + 0.1
-#: (held-out-free priors), held-out synthetic - 0.2.
-CATEGORY_ROT_ITERS: Mapping[str, int] = MappingProxyType({"camera": 2})
+def default_preset(model: CATRE, entry: PretrainedEntry | None = None) -> str:
+    """The preset a dataset refinement uses when none is named: the weights' recommended one
+    (their registry entry), else ``refine`` at the category level and ``fast`` at the instance
+    level (point draws do not pay there: docs/experiments/point_draws.md)."""
+    if entry is not None:
+        return entry.preset
+    return "fast" if model.config.instance else "refine"
 
 
 def make_refiner(
     method: Method = "catre",
     model: CATRE | None = None,
+    options: RefineOptions | str | None = None,
     *,
+    entry: PretrainedEntry | None = None,
     device: str = "cpu",
-    precision: Literal["fp32", "bf16"] = "fp32",
-    seed: int = 0,
+    priors: Mapping[str, np.ndarray] | None = None,
     n_obs: int | None = None,
     icp_method: str = "point",
     icp_direction: str = "scene-to-prior",
     icp_max_distance: float = 0.25,
     icp_max_iter: int = 50,
-    recrop: bool = False,
-    remove_plane: bool = False,
-    fit_gate: bool | None = None,
-    priors: Mapping[str, np.ndarray] | None = None,
-    gate_init: bool = False,
-    draws: int | None = None,
-    rot_iters: Mapping[str, int] | None = None,
+    **overrides: Any,
 ) -> FrameRefiner:
-    """The refiner of a method name.
+    """The refiner of a method name, every method on the same observations.
 
     Args:
-        method: ``"catre"`` (``model``, default the shipped weights), ``"icp"``
-            (:class:`~catre.baselines.IcpRefiner`) or ``"none"`` (the inits unchanged).
+        method: ``"catre"`` (``model``, default the shipped weights with their registry entry),
+            ``"icp"`` (:class:`~catre.baselines.IcpRefiner`) or ``"none"`` (the inits unchanged).
         model: the CATRE network; for ``icp`` / ``none`` it only fixes N_o (the shipped model's
-            when None), so the baselines see CATRE's points.
+            when None) and the level, so the baselines see CATRE's points.
+        options: a preset name or :class:`~catre.refiner.RefineOptions` (None:
+            :func:`default_preset`); ``overrides`` replace single fields. The baselines use its
+            ``seed``, ``recrop`` and ``remove_plane`` and refuse CATRE-only switches
+            (``draws`` > 1, a rotation hold, ``gate_init``).
+        entry: the weights' registry entry (policy: rotation hold, recommended preset).
+        priors: category -> prior points instead of the bundled priors, for every method alike.
         n_obs: observed points per object, overriding the model's N_o (baselines only).
         icp_*: the ICP options (:func:`catre.baselines.icp_refine`).
-        recrop, remove_plane: the observation switches of
-            :meth:`catre.refiner.FrameRefiner.refine_frame` (re-crop around each iteration's
-            estimate; drop the support plane's points), for every method alike.
-        fit_gate: :attr:`catre.Refiner.fit_gate` (``"catre"`` only; default on for CATRE).
-        priors: category -> prior points instead of the bundled priors
-            (:attr:`catre.refiner.FrameRefiner.priors`; e.g. SPD's mean shapes through
-            :func:`catre.data.priors.load_mean_shapes`), for every method alike.
-        gate_init: :attr:`catre.Refiner.gate_init` (``"catre"`` with the fit gate only).
-        draws: :attr:`catre.Refiner.draws`, point draws averaged per iteration (``"catre"`` only);
-            default :data:`CATEGORY_DRAWS` for a category-level CATRE, 1 at the instance level.
-        rot_iters: :attr:`catre.Refiner.rot_iters`, the iterations whose rotation each named
-            category takes (``"catre"`` only; ``{}``: every iteration, the paper's); default
-            :data:`CATEGORY_ROT_ITERS` for a category-level CATRE, none at the instance level.
     """
-    if fit_gate and method != "catre":
-        raise ValueError(f"fit_gate: gates CATRE's iterations; method {method!r} has none")
-    if gate_init and method != "catre":
-        raise ValueError(f"gate_init: a CATRE option; method {method!r} does not take it")
-    if gate_init and (fit_gate is False or recrop):
-        raise ValueError("gate_init: needs the fit gate, which is not applied with recrop")
-    if draws is not None:
-        check_count(draws, "draws")
-        if draws > 1 and method != "catre":
-            raise ValueError(f"draws: averages CATRE's network outputs; method {method!r} has none")
-    if rot_iters and method != "catre":
-        raise ValueError(f"rot_iters: holds CATRE's rotation updates; method {method!r} has none")
-    ref = _make(method, model, device, precision, seed, n_obs, icp_method, icp_direction, icp_max_distance,
-                icp_max_iter)  # fmt: skip
-    ref.recrop, ref.remove_plane = bool(recrop), bool(remove_plane)
-    ref.fit_gate = method == "catre" if fit_gate is None else bool(fit_gate)
-    if method == "catre":
-        ref.gate_init = bool(gate_init)
-        ref.draws = int(draws) if draws is not None else 1 if ref.instance else CATEGORY_DRAWS
-        if rot_iters is None:
-            rot_iters = {} if ref.instance else CATEGORY_ROT_ITERS
-        ref.rot_iters = check_rot_iters(rot_iters, ref.instance)
-    if priors is not None:
-        if ref.instance:
-            raise ValueError("priors: category priors do not apply to an instance-level refiner")
-        ref.priors = dict(priors)
-    return ref
-
-
-def _make(
-    method: str,
-    model: CATRE | None,
-    device: str,
-    precision: Literal["fp32", "bf16"],
-    seed: int,
-    n_obs: int | None,
-    icp_method: str,
-    icp_direction: str,
-    icp_max_distance: float,
-    icp_max_iter: int,
-) -> FrameRefiner:
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if method == "catre" and n_obs is not None:
         raise ValueError("n_obs is the CATRE model's own; it can only be set for the baselines")
-    if method == "none":  # observes nothing: no weights to load
-        return NoRefiner(n_obs=n_obs or 1024, seed=seed)
+    if model is None and method == "none" and n_obs is None:
+        n_obs = 1024  # observes nothing: no weights to load
     if model is None and (method == "catre" or n_obs is None):
-        from ..model.pretrained import load_pretrained
-
-        model = load_pretrained()
+        entry = get_entry()
+        model = load_pretrained(entry.name)
+    preset = default_preset(model, entry) if method == "catre" else "fast"  # type: ignore[arg-type]
+    opts = get_options(options, default=preset, **overrides)
     if method == "catre":
-        return Refiner(model, device=device, precision=precision, seed=seed)  # type: ignore[arg-type]
+        return Refiner(model, opts, device=device, priors=priors, entry=entry)  # type: ignore[arg-type]
+    for name, bad in (("draws", opts.draws > 1), ("rot_iters", bool(opts.rot_iters)),
+                      ("gate_init", opts.gate_init)):  # fmt: skip
+        if bad:
+            raise ValueError(f"{name}: a CATRE option; method {method!r} does not take it")
+    front = {"recrop": opts.recrop, "remove_plane": opts.remove_plane, "priors": priors}
+    if method == "none":
+        return NoRefiner(n_obs=n_obs or model.config.n_obs, seed=opts.seed, **front)  # type: ignore[union-attr]
     return IcpRefiner(
         icp_method,  # type: ignore[arg-type]
         direction=icp_direction,  # type: ignore[arg-type]
         max_distance=icp_max_distance,
         max_iter=icp_max_iter,
         n_obs=n_obs or model.config.n_obs,  # type: ignore[union-attr]
-        seed=seed,
+        seed=opts.seed,
         instance=model is not None and model.config.instance,
+        **front,
     )
 
 
@@ -358,14 +306,6 @@ class RefineReport:
         return self.n_obj / self.t_refine if self.t_refine > 0 else float("nan")
 
 
-def _precision(refiner: FrameRefiner) -> str:
-    return str(getattr(refiner, "precision", "fp32"))
-
-
-def _device(refiner: FrameRefiner) -> str:
-    return str(getattr(refiner, "device", "cpu"))
-
-
 def _iteration_arrays(
     result: Any, history: Sequence[tuple[np.ndarray, ...]]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -484,20 +424,12 @@ def refine_dataset(
     if len(set(names)) != len(names):
         raise ValueError(f"{init}: several results name the same frame; output names would clash")
     out_dir = prepare_output_dir(out, overwrite, resume=resume)
+    settings = refiner.settings()
     rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
-                       device=_device(refiner), precision=_precision(refiner))  # fmt: skip
+                       device=settings["device"], precision=settings["precision"])  # fmt: skip
     info = {
-        "method": refiner.name,
-        "recrop": refiner.recrop,
-        "remove_plane": refiner.remove_plane,
-        "fit_gate": refiner.fit_gate,
-        "draws": refiner.draws,
-        "rot_iters": dict(refiner.rot_iters or {}),
-        "priors": "bundled" if refiner.priors is None else "given (FrameRefiner.priors)",
+        **settings,
         "iters": iters,
-        "n_obs": refiner.n_obs,
-        "precision": rep.precision,
-        "seed": refiner.seed,
         "init": str(init),
         "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
         "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "

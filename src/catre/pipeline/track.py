@@ -146,7 +146,6 @@ def track_sequences(
     vis: int = 0,
     progress: bool = True,
     overwrite: bool = False,
-    gate_init: bool = True,
     motion: Literal["camera", "none"] = "camera",
 ) -> TrackRunReport:
     """Track every labelled object of the sequences under ``data`` (module doc).
@@ -160,8 +159,6 @@ def track_sequences(
         min_points: fewer observed points and the object is lost.
         vis: save the first ``vis`` frames annotated in ``out/vis``.
         overwrite: replace the results already in ``out`` (otherwise refused).
-        gate_init: :class:`catre.Tracker`'s ``gate_init`` (the previous estimate competes in the
-            fit gate).
         motion: :class:`catre.Tracker`'s ``motion`` (``"camera"``: the previous estimate is moved
             by the camera's motion before it is refined; ``"none"``).
 
@@ -209,7 +206,6 @@ def track_sequences(
             iters,
             min_points=min_points,
             max_step=max_step,
-            gate_init=gate_init,
             motion=motion,
         )
         seen: set[int] = set()
@@ -298,7 +294,6 @@ def track_sequences(
         return rep
     # the same pairing as `catre eval tracking` on the written files: one implementation
     rep.metrics = pair_tracking_results(written).evaluate()
-    gates = bool(getattr(refiner, "fit_gate", False)) and not (refiner.recrop and iters > 1)
     rep.summary = {
         **rep.metrics.summary(),
         "hz": rep.hz,
@@ -312,11 +307,7 @@ def track_sequences(
         "init_entries_unmatched": rep.unmatched,
         "untracked_objects": rep.untracked,
         "no_init_updates": rep.no_init_updates,
-        # the effective switches: neither gate acts when each iteration re-crops
-        "fit_gate": gates,
-        "gate_init": bool(gate_init and gates),
-        "recrop": bool(refiner.recrop),
-        "draws": int(getattr(refiner, "draws", 1)),
+        "refiner": refiner.settings(),
         "motion": motion,
         "predicted_updates": rep.predicted,
     }

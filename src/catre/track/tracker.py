@@ -152,13 +152,15 @@ class TrackUpdate:
 class Tracker:
     """Track several objects at once through a sequence of RGB-D frames.
 
-    >>> tracker = Tracker(Refiner.from_official("model_final_wo_optim-82cf930e.pth"))  # doctest: +SKIP
+    >>> tracker = Tracker(Refiner.from_pretrained(options="track"))                    # doctest: +SKIP
     >>> out = tracker.step(0, depth, K, {1: mask1, 2: mask2}, {1: "mug", 2: "bowl"},
     ...                    inits={1: (R1, t1, s1), 2: (R2, t2, s2)})                   # doctest: +SKIP
     >>> out = tracker.step(1, depth1, K, {1: mask1b, 2: mask2b})                       # doctest: +SKIP
 
     Args:
-        refiner: the :class:`~catre.Refiner`.
+        refiner: the :class:`~catre.Refiner`; its options decide how a frame is refined (the
+            ``track`` preset: a tracked object's previous estimate competes in the fit gate, so its
+            pose changes only when a refinement explains the frame better).
         iters: refinement iterations per frame (default: the model's).
         min_points: fewer observed points than this and the object is lost.
         max_step: a refinement that moves an object further than this (metres) in one frame has
@@ -167,11 +169,6 @@ class Tracker:
             way) has diverged.
         initializer: called as ``initializer(key)`` for objects that need an init and have none
             in ``inits``; returns ``(R, t, s)`` or None.
-        gate_init: a tracked object's previous estimate competes in CATRE's fit gate
-            (:attr:`catre.Refiner.gate_init`): its pose changes only when a refinement explains
-            the frame better, so a network that does not stop at the truth does not drift. Not
-            for (re-)initialised objects (a supplied init is refined as in single-shot use), not
-            with the refiner's ``recrop``; needs its fit gate; other refiners ignore it.
         motion: ``"camera"`` moves each tracked object's previous estimate by the camera's motion
             since the previous frame before refining it (:mod:`catre.track.motion`); ``"none"``
             refines the previous estimate as it is (CATRE's tracking protocol).
@@ -185,7 +182,6 @@ class Tracker:
         max_step: float = 0.1,
         max_size_change: float = 1.5,
         initializer: Callable[[Hashable], PoseTuple | None] | None = None,
-        gate_init: bool = True,
         motion: Motion = "camera",
     ) -> None:
         if min_points < 1:
@@ -202,7 +198,6 @@ class Tracker:
         self.max_step = float(max_step)
         self.max_size_change = float(max_size_change)
         self.initializer = initializer
-        self.gate_init = bool(gate_init)
         self.motion = motion
         self.camera = CameraMotion() if motion == "camera" else None
         self.states: dict[Hashable, TrackState] = {}
@@ -315,7 +310,9 @@ class Tracker:
             self.iters,
             depth_scale=depth_scale,
             min_points=self.min_points,
-            gate_init=[self.gate_init and w is None for w in why],  # tracked objects, not new inits
+            # a tracked object's previous estimate may compete in the fit gate (the refiner's
+            # options decide: the track preset); a (re-)initialised one is refined as a single shot
+            gate_init=[w is None for w in why],
         )
         for i, key in enumerate(keys):
             init = (R0[i], t0[i], s0[i])

@@ -1,0 +1,160 @@
+"""How a :class:`~catre.Refiner` refines: one frozen :class:`RefineOptions` and its named presets.
+
+Every switch of the refinement lives here, with its default, and every combination that cannot
+work is refused here (:meth:`RefineOptions.__post_init__`), so the command line, the pipelines
+and the tracker only choose a preset and override fields. What belongs to one weight file (its
+rotation hold, its recommended preset) lives on its registry entry
+(:class:`catre.model.pretrained.PretrainedEntry`), not here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Literal
+
+from ..checks import check_count
+from ..geometry.symmetry import CATEGORIES
+
+__all__ = ["PRESETS", "Precision", "RefineOptions", "get_options"]
+
+Precision = Literal["fp32", "bf16", "auto"]
+PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
+
+
+def _check_bool(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
+def _check_rot_iters(value: Any) -> Mapping[str, int] | None:
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise ValueError(f"rot_iters must map category names to iteration counts, got {value!r}")
+    unknown = sorted(str(c) for c in value if c not in CATEGORIES)
+    if unknown:
+        raise ValueError(
+            f"rot_iters: unknown categor{'y' if len(unknown) == 1 else 'ies'} {unknown} "
+            f"(known: {list(CATEGORIES)})"
+        )
+    return MappingProxyType(
+        {str(c): check_count(k, f"rot_iters[{c!r}]", minimum=0) for c, k in value.items()}
+    )
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """The refinement's switches (frozen; derive variants with :meth:`replace`).
+
+    Attributes:
+        iters: iterations per call (None: the model's, 4).
+        fit_gate: keep an iteration's estimate only when it fits the observation better than the
+            kept one (:mod:`catre.refiner.loop`); False returns the last iteration, as the
+            reference implementation does.
+        gate_init: with the fit gate, the init competes too (the tracker's previous estimate);
+            needs ``fit_gate``, not with ``recrop``.
+        draws: independent N_o-point draws of each observed cloud whose network outputs are
+            averaged at every iteration (1: the paper's).
+        rot_iters: category -> how many iterations update its rotation (later ones refine only
+            translation and size); ``{}``: every iteration (the paper's); None: the weight file's
+            own hold (its registry entry), none for weights without an entry.
+        recrop: re-crop the observed cloud around each iteration's estimate (every method).
+        remove_plane: drop the points of the frame's support plane before refining (every method).
+        precision: ``"fp32"``, ``"bf16"`` (a bf16 network copy, poses composed in fp32) or
+            ``"auto"`` (bf16 where the device computes it natively, else fp32:
+            :func:`catre.refiner.catre.native_bf16`).
+        chunk_size: objects per forward pass (None: about 4096 points per chunk).
+        seed: seed of the point sampling, so a call is reproducible.
+        compile: compile the network with ``torch.compile`` (meant for GPUs).
+    """
+
+    iters: int | None = None
+    fit_gate: bool = True
+    gate_init: bool = False
+    draws: int = 1
+    rot_iters: Mapping[str, int] | None = field(default_factory=lambda: MappingProxyType({}))
+    recrop: bool = False
+    remove_plane: bool = False
+    precision: Precision = "fp32"
+    chunk_size: int | None = None
+    seed: int = 0
+    compile: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("fit_gate", "gate_init", "recrop", "remove_plane", "compile"):
+            _check_bool(getattr(self, name), name)
+        if self.iters is not None:
+            check_count(self.iters, "iters")
+        check_count(self.draws, "draws")
+        if self.chunk_size is not None:
+            check_count(self.chunk_size, "chunk_size")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        object.__setattr__(self, "rot_iters", _check_rot_iters(self.rot_iters))
+        # the incompatible pairs, each refused here and nowhere else
+        if self.gate_init and not self.fit_gate:
+            raise ValueError("gate_init: the init competes in the fit gate; it needs fit_gate=True")
+        if self.recrop and self.fit_gate:
+            raise ValueError(
+                "recrop with fit_gate: the fit gate compares iterations on one observed cloud, and "
+                "recrop gives each iteration another; set fit_gate=False with recrop=True"
+            )
+
+    def replace(self, **changes: Any) -> RefineOptions:
+        """A copy with ``changes`` applied (checked like a new one)."""
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ValueError(
+                f"unknown refine option(s) {unknown}; options: {[f.name for f in dataclasses.fields(self)]}"
+            )
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (JSON- and pickle-safe), as results files record them."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["rot_iters"] = None if self.rot_iters is None else dict(self.rot_iters)
+        return out
+
+    def __reduce__(self) -> tuple[Any, ...]:  # the read-only rot_iters mapping does not pickle
+        return (_from_dict, (self.to_dict(),))
+
+
+def _from_dict(values: dict[str, Any]) -> RefineOptions:
+    return RefineOptions(**values)
+
+
+#: The named presets. ``paper``: the reference behaviour (last iteration, one draw, every
+#: rotation), to reproduce the paper's figures. ``refine``: dataset refinement, accuracy first
+#: (fit gate, point draws, the weights' rotation hold; docs/experiments/point_draws.md).
+#: ``fast``: one draw with the fit gate (``catre demo``, single calls). ``track``: the tracker's,
+#: whose init is the previous estimate and competes in the gate (docs/experiments/tracking.md).
+PRESETS: Mapping[str, RefineOptions] = MappingProxyType(
+    {
+        "paper": RefineOptions(fit_gate=False),
+        "refine": RefineOptions(draws=8, rot_iters=None),
+        "fast": RefineOptions(),
+        "track": RefineOptions(gate_init=True),
+    }
+)
+
+
+def get_options(
+    options: RefineOptions | str | None = None, default: str = "fast", **overrides: Any
+) -> RefineOptions:
+    """Options from a preset name or an instance (None: the preset ``default``), with
+    ``overrides`` applied: ``get_options("paper", draws=8)``."""
+    if options is None:
+        options = default
+    if isinstance(options, str):
+        if options not in PRESETS:
+            raise ValueError(f"unknown preset {options!r}; presets: {', '.join(PRESETS)}")
+        options = PRESETS[options]
+    if not isinstance(options, RefineOptions):
+        raise ValueError(f"options must be a preset name or a RefineOptions, got {type(options).__name__}")
+    return options.replace(**overrides) if overrides else options
