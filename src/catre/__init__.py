@@ -31,13 +31,27 @@ _EXPORTS = {
     "Tracker": "catre.track.tracker",
 }
 
-__all__ = sorted([*_EXPORTS, "__version__"])
+__all__ = [
+    "CATEGORIES",
+    "CATRE",
+    "MODEL_CONFIGS",
+    "PRESETS",
+    "CatreConfig",
+    "FrameRefineResult",
+    "Pose",
+    "RefineOptions",
+    "RefineResult",
+    "Refiner",
+    "Tracker",
+    "__version__",
+    "build_model",
+]
 
 if TYPE_CHECKING:
     from .geometry.symmetry import CATEGORIES
     from .model.catre import CATRE, Pose, build_model
     from .model.config import MODEL_CONFIGS, CatreConfig
-    from .refiner import PRESETS, FrameRefineResult, RefineOptions, RefineResult, Refiner
+    from .refiner import PRESETS, FrameRefineResult, RefineOptions, Refiner, RefineResult
     from .track.tracker import Tracker
 
 

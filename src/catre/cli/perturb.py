@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-
 #: catre.data.perturb's profile names, spelled out so that parsing arguments imports no torch
 #: (tests/test_options.py checks that they agree)
 PROFILE_NAMES: tuple[str, ...] = ("gt-noise", "nocs", "spd", "dualposenet")
