@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Does the refiner stop at the truth? Start every object AT its ground-truth pose and measure how
-far each iteration walks away (MODEL_CARD.md, "Iterations").
+far each iteration walks away (docs/experiments/fit_gate.md).
 
     python scripts/fixed_point_probe.py [--data data/synth/val] [--frames 40] [--ckpt PT]
         [--iters 4] [--fit-gate] [--turn-deg D --axis {x,y,z} [--turn-obs]]
@@ -9,7 +9,7 @@ A refiner that has converged should leave a correct pose where it is (up to its 
 that keeps moving accumulates the walk in tracking, where each estimate is the next init, and
 loses accuracy with more iterations. Exact masks, the model's own N_o points, the dataset's
 ground-truth sizes. ``--turn-deg D`` starts each object D degrees off about one axis of its own
-frame instead (MODEL_CARD.md, "Rotation about the up axis"); with ``--turn-obs`` the init stays at
+frame instead (docs/experiments/up_axis_rotation.md); with ``--turn-obs`` the init stays at
 the truth and the observed cloud is turned (rigidly, about the same axis through the object's
 centre), the truth with it. Prints, per category, the mean
 rotation error (degrees; symmetric classes about their axis) and translation error (cm) after each

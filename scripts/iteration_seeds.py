@@ -1,6 +1,6 @@
 #!/usr/bin/env python
-"""Do the iterations converge, or is a dip the luck of the sampled points? (MODEL_CARD.md, "Point
-draws".) Refines one set with several point-sampling seeds and reports every iteration's figures
+"""Do the iterations converge, or is a dip the luck of the sampled points? (docs/experiments/
+rotation_hold.md.) Refines one set with several point-sampling seeds and reports every iteration's figures
 as a mean and spread over the seeds.
 
     python scripts/iteration_seeds.py --data runs/real_shapes/test --init runs/real_shapes/init_leak_10

@@ -1,4 +1,4 @@
-"""Why the TS-Head did not refine the size, and what the size gain changes (MODEL_CARD.md).
+"""Why the TS-Head did not refine the size, and what the size gain changes (docs/experiments/size_gain.md).
 
 The encoder of a trained network is frozen; its pooled features and ``s_init`` are cached for a few
 thousand training objects whose initial sizes are off by 5-20 %. Then copies of the trained

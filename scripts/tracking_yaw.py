@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Does a tracker follow the turn of an object about its up axis? (MODEL_CARD.md, "Tracking").
+"""Does a tracker follow the turn of an object about its up axis? (docs/experiments/tracking.md).
 
     python scripts/tracking_yaw.py OUT [OUT ...]
 

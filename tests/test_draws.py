@@ -13,12 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import catre
-from _refine_helpers import identity_model
+from _refine_helpers import identity_model, turning_model
 from catre.data.priors import bundled_prior
 from catre.geometry.rotations import axis_angle_to_matrix, geodesic_angle, mean_rotation, random_rotation
 from catre.pipeline import make_refiner
 from catre.refiner import PRESETS, prepare_points
-from test_fit_gate import turning_model
 
 
 def _object(n: int = 600, seed: int = 0):
@@ -82,7 +81,7 @@ def test_draws_of_a_network_that_ignores_its_points_change_nothing() -> None:
 
 def test_each_iteration_sees_draw_zero_and_independent_draws_of_the_given_cloud(monkeypatch) -> None:
     pts, R, t, s = _object()
-    ref = catre.Refiner(identity_model(), fit_gate=False, draws=3)
+    ref = catre.Refiner(identity_model(), fit_gate=False, draws=3, early_exit=None)
     seen = _spy_on_clouds(ref, monkeypatch)
     ref.refine(pts, "mug", R, t, s, iters=2)
     n_o = ref.n_obs
@@ -140,8 +139,8 @@ def test_draws_is_checked_recorded_and_refused_where_it_cannot_act(tmp_path: Pat
     with pytest.raises(ValueError, match="draws"):
         make_refiner("icp", identity_model(), draws=2)
     assert make_refiner("catre", identity_model(), draws=5).options.draws == 5
-    # dataset refinement (the refine preset): 8 draws at the category level, 1 at the instance level
-    assert make_refiner("catre", identity_model()).options.draws == PRESETS["refine"].draws == 8
+    # dataset refinement (the refine preset): 4 draws at the category level, 1 at the instance level
+    assert make_refiner("catre", identity_model()).options.draws == PRESETS["refine"].draws == 4
     assert make_refiner("catre", identity_model("catre_instance_256")).options.draws == 1
     assert catre.Refiner(identity_model()).options.draws == 1  # the class itself (fast), track, demo
     parser = build_parser()
@@ -149,12 +148,38 @@ def test_draws_is_checked_recorded_and_refused_where_it_cannot_act(tmp_path: Pat
     assert parser.parse_args(refine).draws is None  # the preset's
     from catre.cli.common import refine_options
 
-    assert refine_options(parser.parse_args(refine), "refine").draws == 8
+    assert refine_options(parser.parse_args(refine), "refine").draws == 4
     assert refine_options(parser.parse_args([*refine, "--official", "x.pth"]), "refine").draws == 1  # paper
-    official = parser.parse_args([*refine, "--official", "x.pth", "--draws", "4"])
-    assert refine_options(official, "refine").draws == 4
+    official = parser.parse_args([*refine, "--official", "x.pth", "--draws", "3"])
+    assert refine_options(official, "refine").draws == 3
     for cmd in (refine, ["track", "--data", "d", "--out", "o"], ["demo"]):
         assert parser.parse_args([*cmd, "--draws", "3"]).draws == 3
     code = main(["refine", "--data", str(tmp_path), "--init", str(tmp_path), "--out", str(tmp_path / "o"),
                  "--method", "icp", "--draws", "2"])  # fmt: skip
     assert code == 1 and "--draws" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("chunk", [None, 2, 5])
+def test_the_prior_encoded_once_for_every_draw_gives_what_the_repeated_prior_gives(chunk) -> None:
+    """D draws of B objects (draw-major) against one prior each: the same poses as the prior
+    repeated D times (the prior does not depend on the draw), in any chunking of the objects."""
+    torch.manual_seed(3)
+    net = catre.CATRE("catre_256").eval()
+    D, B = 3, 4
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(D * B, 256, 3, generator=g) * 0.05 + torch.tensor([0.0, 0.0, 0.7])
+    prior = torch.randn(B, 256, 3, generator=g) * 0.3
+    pose = catre.Pose(
+        torch.eye(3).expand(B, 3, 3).repeat(D, 1, 1),
+        torch.tensor([[0.0, 0.0, 0.7]]).expand(D * B, 3),
+        torch.full((D * B, 3), 0.15),
+    )
+    with torch.inference_mode():
+        shared = net.iterate(obs, prior, pose, iters=1, chunk=chunk)[0]
+        repeated = net.iterate(obs, prior.repeat(D, 1, 1), pose, iters=1)[0]
+        with pytest.raises(ValueError, match="one iteration per call"):
+            net.iterate(obs, prior, pose, iters=2)
+        with pytest.raises(ValueError, match="whole number of draws"):
+            net(obs[:5], prior, pose.s[:5])
+    for a, b in zip(shared, repeated, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0)

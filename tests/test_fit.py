@@ -101,7 +101,11 @@ def test_recrop_and_plane_removal_switches(scene) -> None:
         ref = catre.Refiner(model, "fast", **switches)
         return ref.refine_frame(frame.depth_mm, K, masks, cats, R, t, s)
 
-    base, plane, recrop = refined(), refined(remove_plane=True), refined(recrop=True, fit_gate=False)
+    base, plane, recrop = (
+        refined(),
+        refined(remove_plane=True),
+        refined(recrop=True, fit_gate=False, early_exit=None),
+    )
     for out in (base, plane, recrop):
         assert out.ok.all() and len(out.history) == 4 and np.all(np.isfinite(out.t))
     # without the table's points the cloud changes: fewer valid points, all off the plane

@@ -12,21 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import catre
-from _refine_helpers import identity_model
+from _refine_helpers import identity_model, turning_model
 from catre.data.priors import bundled_prior
 from catre.geometry.fit import fit_score
 from catre.geometry.rotations import axis_angle_to_matrix
 from catre.pipeline import make_refiner
-
-
-def turning_model(deg: float, config: str = "catre_256") -> catre.CATRE:
-    """A network that turns every estimate by ``deg`` about the camera's y axis, whatever it sees
-    (a refiner that does not stop at the truth, exaggerated)."""
-    model = identity_model(config)
-    a = math.radians(deg)
-    with torch.no_grad():
-        model.rot_head.rot_head_x.neck[0].bias.copy_(torch.tensor([math.cos(a), 0.0, -math.sin(a)]))
-    return model
 
 
 def _object(category: str = "camera"):

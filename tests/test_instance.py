@@ -311,8 +311,25 @@ def test_perturb_refine_and_eval_bop_instance_level(bop_synth: Path, tmp_path: P
     main(["perturb", "--format", "bop", "--data", str(split), "--models", str(models), "--profile", "posecnn",
           "--out", str(again), "--no-progress"])  # fmt: skip
     assert init.read_text() == again.read_text()  # deterministic per seed
-    assert main(["perturb", "--format", "bop", "--data", str(split), "--models", str(models),
-                 "--profile", "posecnn", "--out", str(again), "--no-progress"]) == 1  # exists: refused
+    assert (
+        main(
+            [
+                "perturb",
+                "--format",
+                "bop",
+                "--data",
+                str(split),
+                "--models",
+                str(models),
+                "--profile",
+                "posecnn",
+                "--out",
+                str(again),
+                "--no-progress",
+            ]
+        )
+        == 1
+    )  # exists: refused
     ckpt = tmp_path / "identity.pt"
     save_checkpoint(ckpt, identity_model("catre_instance_256"))
     out = tmp_path / "refined"

@@ -16,7 +16,14 @@ from catre.data.depth import intrinsics_params
 from catre.geometry.registration import grid_normals, icp_projective, voxel_downsample
 from catre.geometry.rotations import geodesic_angle
 from catre.track import Tracker
-from catre.track.motion import CameraMotion, object_follows, scene_cloud, scene_target
+from catre.track.motion import (
+    CameraMotion,
+    _RayLookup,
+    block_intrinsics,
+    object_follows,
+    scene_cloud,
+    scene_target,
+)
 
 K = Intrinsics(320.0, 320.0, 160.0, 120.0, 320, 240)
 #: the inside of a pyramid (four walls meeting ahead of the camera), camera frame of the first
@@ -80,6 +87,14 @@ def test_voxel_downsample_bad_voxel() -> None:
         voxel_downsample(np.zeros((3, 3)), 0.0)
 
 
+def test_voxel_downsample_of_a_cloud_too_wide_to_pack() -> None:
+    # kilometres apart at a millimetre voxel: more voxels than one integer holds with the indices
+    p = np.array([[0, 0, 0], [2e6, 2e6, 2e6], [1e-4, 0, 0], [2e6, 2e6, 2e6 + 1e-4], [0.5, 0, 0]])
+    np.testing.assert_allclose(
+        voxel_downsample(p, 1e-3), [[5e-5, 0, 0], [2e6, 2e6, 2e6 + 5e-5], [0.5, 0, 0]], atol=1e-9
+    )
+
+
 def test_grid_normals_are_the_walls_normals() -> None:
     z = _render()[::4, ::4]  # every 4th pixel, as the tracker's target
     fx, fy, cx, cy = intrinsics_params(K)
@@ -101,20 +116,72 @@ def test_projective_icp_recovers_a_camera_motion(deg: float, axis: tuple, shift:
     T = _motion(deg, axis, shift)
     prev = scene_cloud(_render(), K, 1.0)
     grid, normals, valid = scene_target(_render(T), K, 1.0)
-    fit = icp_projective(prev, grid, normals, valid, intrinsics_params(K), 4)
+    fit = icp_projective(prev, grid, normals, valid, block_intrinsics(K, 4), 1)
     assert np.degrees(geodesic_angle(fit.T[:3, :3], T[:3, :3])) < 0.02
     assert np.linalg.norm(fit.T[:3, 3] - T[:3, 3]) < 5e-4
     assert fit.inlier_share > 0.5 and fit.rmse < 1e-3  # pairs within 1 cm of a 4-pixel grid
 
 
+def test_projective_icp_weights() -> None:
+    T = _motion(1.0, (0, 1, 0), (0.005, 0, 0.002))
+    prev = scene_cloud(_render(), K, 1.0)
+    grid, normals, valid = scene_target(_render(T), K, 1.0)
+    gi = block_intrinsics(K, 4)
+    plain = icp_projective(prev, grid, normals, valid, gi, 1)
+    ones = icp_projective(prev, grid, normals, valid, gi, 1, weights=np.ones(len(prev)))
+    np.testing.assert_allclose(ones.T, plain.T, atol=1e-12)
+    # points weighted 0 do not count: wrong points among them change nothing
+    bad = np.concatenate([prev, prev[:50] + np.array([0.004, 0.0, 0.0])])
+    w = np.concatenate([np.ones(len(prev)), np.zeros(50)])
+    fit = icp_projective(bad, grid, normals, valid, gi, 1, weights=w)
+    np.testing.assert_allclose(fit.T, plain.T, atol=1e-9)
+    with pytest.raises(ValueError, match="weights"):
+        icp_projective(prev, grid, normals, valid, gi, 1, weights=-np.ones(len(prev)))
+    with pytest.raises(ValueError, match="weights"):
+        icp_projective(prev, grid, normals, valid, gi, 1, weights=np.ones(3))
+
+
 def test_projective_icp_bad_inputs() -> None:
     grid, normals, valid = scene_target(_render(), K, 1.0)
+    gi = block_intrinsics(K, 4)
     with pytest.raises(ValueError, match="source"):
-        icp_projective(np.zeros((4, 2)), grid, normals, valid, intrinsics_params(K), 4)
+        icp_projective(np.zeros((4, 2)), grid, normals, valid, gi, 1)
     with pytest.raises(ValueError, match="normals"):
-        icp_projective(np.zeros((4, 3)), grid, normals[:-1], valid, intrinsics_params(K), 4)
+        icp_projective(np.zeros((4, 3)), grid, normals[:-1], valid, gi, 1)
     with pytest.raises(ValueError, match="max_dists"):
-        icp_projective(np.zeros((4, 3)), grid, normals, valid, intrinsics_params(K), 4, max_dists=(0.0,))
+        icp_projective(np.zeros((4, 3)), grid, normals, valid, gi, 1, max_dists=(0.0,))
+
+
+def test_scene_target_block_means_lie_on_the_walls() -> None:
+    grid, _, valid = scene_target(_render(), K, 1.0)
+    assert grid.shape == (K.height // 4, K.width // 4, 3) and valid.mean() > 0.8
+    p = grid[valid]
+    off = np.min([np.abs(p @ n - d) for n, d in ROOM], axis=0)  # distance to the nearest wall
+    assert np.mean(off < 1e-4) > 0.95  # all but the blocks where two walls meet
+    # each block mean projects to its own cell under block_intrinsics
+    fx, fy, cx, cy = block_intrinsics(K, 4)
+    v, u = np.nonzero(valid)
+    np.testing.assert_allclose(fx * p[:, 0] / p[:, 2] + cx, u, atol=0.05)
+    np.testing.assert_allclose(fy * p[:, 1] / p[:, 2] + cy, v, atol=0.05)
+
+
+def test_scene_target_drops_blocks_on_a_depth_edge() -> None:
+    z = np.full((K.height, K.width), 1.0)
+    z[:, 162:] = 1.3  # a step inside the blocks of columns 160-163 (cell 40)
+    z[:50, :] = 0.0  # rows 48-51: half of cell 12's pixels measured, 0-47 none
+    z[51, :] = 0.0  # cell 12: less than half now
+    grid, _, _ = scene_target(z, K, 1.0)
+    has = grid[..., 2] > 0
+    assert not has[:, 40].any() and has[13:, 39].all() and has[13:, 41].all()
+    assert not has[:13].any()
+    np.testing.assert_allclose(grid[13:, 39, 2], 1.0)
+    np.testing.assert_allclose(grid[13:, 41, 2], 1.3)
+    with pytest.raises(ValueError, match="stride"):
+        scene_target(z, K, 1.0, stride=0)
+    with pytest.raises(ValueError, match="stride"):
+        scene_cloud(z, K, 1.0, stride=6)
+    with pytest.raises(ValueError, match="stride"):
+        block_intrinsics(K, 0)
 
 
 # ----------------------------------------------------------------------------- camera motion
@@ -133,6 +200,27 @@ def test_camera_motion_needs_consecutive_frames() -> None:
     assert far is not None and not far.ok
     with pytest.raises(ValueError, match="max_dists"):
         CameraMotion(max_dists=())
+    with pytest.raises(ValueError, match="source_stride"):
+        CameraMotion(source_stride=6)
+    with pytest.raises(ValueError, match="target_stride"):
+        CameraMotion(target_stride=0)
+    with pytest.raises(ValueError, match="max_iters"):
+        CameraMotion(max_iters=0)
+
+
+def test_camera_motion_starts_from_the_last_motion() -> None:
+    # a steady motion: the third frame's registration starts from the second's estimate
+    T = _motion(1.5, (0.2, 1, 0), (0.008, 0.002, 0))
+    fits = {}
+    for predict in (True, False):
+        cm = CameraMotion(predict=predict)
+        cm.update(0, _render(), K, 1.0)
+        cm.update(1, _render(T), K, 1.0)
+        fits[predict] = cm.update(2, _render(T @ T), K, 1.0)
+    for m in fits.values():
+        assert m is not None and m.ok
+        assert np.degrees(geodesic_angle(m.T[:3, :3], T[:3, :3])) < 0.02
+        assert np.linalg.norm(m.T[:3, 3] - T[:3, 3]) < 5e-4
 
 
 def test_object_follows_the_camera_only_when_static() -> None:
@@ -143,6 +231,38 @@ def test_object_follows_the_camera_only_when_static() -> None:
     assert object_follows(pts, moved, T)  # static in the scene: it moved with the camera
     assert not object_follows(pts, pts, T)  # held in front of the camera: it did not
     assert not object_follows(pts[:0], moved, T)
+    assert not object_follows(pts, moved[:0], T)
+    assert not object_follows(pts, -moved, T)  # behind the camera: seen on no ray
+    with pytest.raises(ValueError, match="cur_points"):
+        object_follows(pts, moved[:, :2], T)
+    with pytest.raises(ValueError, match="prev_points"):
+        object_follows(pts.ravel(), moved, T)
+    with pytest.raises(ValueError, match="T"):
+        object_follows(pts, moved, T[:3])
+    with pytest.raises(ValueError, match="cur_points"):
+        object_follows(pts, np.concatenate([moved, [[np.nan, 0.0, 1.0]]]), T)
+    with pytest.raises(ValueError, match="prev_points"):
+        object_follows(np.concatenate([pts, [[0.0, np.inf, 1.0]]]), moved, T)
+
+
+def test_object_follows_on_depth_images() -> None:
+    # a cube on the floor of the room, its pixels back-projected as the tracker does
+    c, h = np.array([0.1, 0.3, 1.2]), 0.08
+    T = _motion(2.0, (0, 1, 0), (0.01, 0.0, 0.0))
+    depth0 = _render(cube=(c, h))
+    prev = _cloud(depth0, _cube_mask(depth0, np.eye(4), c, h))
+    static = _render(T, cube=(c, h))
+    cur = _cloud(static, _cube_mask(static, T, c, h))
+    assert object_follows(prev, cur, T)
+    # the cube carried with the camera: in the camera frame it stays where it was
+    c_held = T[:3, :3].T @ (c - T[:3, 3])  # = T^-1 c: the same camera-frame position afterwards
+    held = _render(T, cube=(c_held, h))
+    assert not object_follows(prev, _cloud(held, _cube_mask(held, T, c_held, h)), T)
+    # a cloud on a line (one pixel row) gets a cell row, not a square of cells
+    line = cur[:1] + np.linspace(0.0, 0.05, 400)[:, None] * np.array([1.0, 0.0, 0.0])
+    look = _RayLookup(line)
+    assert look.W * look.H <= 3 * len(line) + 2
+    assert object_follows(line, line, np.eye(4))
 
 
 def test_tracker_moves_the_previous_estimate_by_the_camera_motion() -> None:
@@ -167,6 +287,14 @@ def test_tracker_moves_the_previous_estimate_by_the_camera_motion() -> None:
     np.testing.assert_allclose(none.init[1], c)  # the paper's protocol: the previous estimate as is
     with pytest.raises(ValueError, match="motion"):
         Tracker(ref, motion="imu")  # type: ignore[arg-type]
+
+
+def _cloud(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The masked pixels' points (float32, as catre.data.depth.backproject_metres gives them)."""
+    fx, fy, cx, cy = intrinsics_params(K)
+    v, u = np.nonzero(mask)
+    z = depth[v, u]
+    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1).astype(np.float32)
 
 
 def _cube_mask(depth: np.ndarray, T: np.ndarray, c: np.ndarray, h: float) -> np.ndarray:

@@ -18,13 +18,17 @@ def test_the_presets_and_what_they_switch() -> None:
     assert set(PRESETS) == {"paper", "refine", "fast", "track"}
     paper = PRESETS["paper"]  # the reference: last iteration, one draw, every rotation
     assert (paper.fit_gate, paper.draws, paper.rot_iters, paper.gate_init) == (False, 1, {}, False)
+    assert (paper.early_exit, paper.precision) == (None, "fp32")
     refine = PRESETS["refine"]  # dataset refinement: gate, draws, the weights' own hold
-    assert (refine.fit_gate, refine.draws, refine.rot_iters) == (True, 8, None)
+    assert (refine.fit_gate, refine.draws, refine.rot_iters, refine.early_exit) == (True, 4, None, None)
     fast, track = PRESETS["fast"], PRESETS["track"]
     assert (fast.fit_gate, fast.draws, fast.rot_iters, fast.gate_init) == (True, 1, {}, False)
-    assert (track.fit_gate, track.draws, track.gate_init) == (True, 1, True)
-    for o in PRESETS.values():
-        assert not (o.recrop or o.remove_plane or o.compile) and o.seed == 0 and o.iters is None
+    assert fast.early_exit == (3.0, 0.03)
+    assert {o.precision for name, o in PRESETS.items() if name != "paper"} == {"auto"}
+    assert (track.fit_gate, track.draws, track.gate_init, track.iters) == (True, 1, True, 1)
+    for name, o in PRESETS.items():
+        assert not (o.recrop or o.remove_plane or o.compile) and o.seed == 0
+        assert o.iters == (1 if name == "track" else None)
 
 
 def test_options_are_frozen_checked_and_refuse_combinations_naming_both() -> None:
@@ -84,7 +88,7 @@ def test_weight_policy_comes_from_the_registry_entry_only() -> None:
         assert e.preset in PRESETS and len(e.sha256) == 64 and e.config
     shipped = catre.Refiner.from_pretrained()
     assert (
-        shipped.entry is entry and shipped.options.draws == 8 and shipped.options.rot_iters == {"camera": 2}
+        shipped.entry is entry and shipped.options.draws == 4 and shipped.options.rot_iters == {"camera": 2}
     )
     assert catre.Refiner.from_pretrained(options="paper").options.rot_iters == {}
     # the same weights without their entry (a --ckpt file): no hold unless asked

@@ -163,7 +163,7 @@ def test_refine_cli_results(dataset: tuple[Path, Path, Path], tmp_path: Path, ca
         src_names = set(d["refine_mask_source"])
         assert len(src_names) == 1 and all(src_names)
         assert d["refine_info"]["iters"] == 4 and d["refine_info"]["n_obs"] == 256
-        assert d["refine_info"]["draws"] == 8  # catre refine's preset (refine) at the category level
+        assert d["refine_info"]["draws"] == 4  # catre refine's preset (refine) at the category level
         # the camera hold is the shipped weights' policy (their registry entry): random weights get none
         assert d["refine_info"]["rot_iters"] == {} and d["refine_info"]["weights"] is None
         n_ok += int(d["refine_ok"].sum())

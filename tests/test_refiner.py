@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import catre
-from catre.geometry.rotations import random_rotation
+from _refine_helpers import front_views
+from catre.geometry.rotations import geodesic_angle, random_rotation
 
 
 @pytest.fixture(scope="module")
@@ -145,3 +146,16 @@ def test_compiled_refiner_matches_eager():
     compiled = catre.Refiner(net, compile=True).refine(pts, prior[:32], R, t, s, iters=2)
     np.testing.assert_allclose(compiled.t, eager.t, atol=1e-4)
     np.testing.assert_allclose(compiled.R, eager.R, atol=1e-4)
+
+
+def test_bf16_agrees_with_fp32_on_the_shipped_weights() -> None:
+    """The bf16 path (``precision="bf16"``, what ``"auto"`` picks where bf16 is native) against
+    fp32, the shipped weights, 6 objects, 4 iterations without the gate (the network alone): within
+    1 degree and 1 mm (the bf16 copy keeps the first layers, the T-Nets' last layers and the
+    TS-Head in fp32; ``catre bench`` measures a median of 0.04 degrees)."""
+    pts, cats, R0, t0, s0 = front_views(6)
+    fp32 = catre.Refiner.from_pretrained(options="paper")
+    bf16 = catre.Refiner(fp32.model, "paper", precision="bf16")
+    a, b = fp32.refine(pts, cats, R0, t0, s0), bf16.refine(pts, cats, R0, t0, s0)
+    assert np.degrees(geodesic_angle(a.R, b.R)).max() < 1.0
+    assert np.abs(a.t - b.t).max() < 1e-3 and np.abs(a.s - b.s).max() < 1e-3

@@ -10,11 +10,10 @@ import pytest
 import torch
 
 import catre
-from _refine_helpers import identity_model
+from _refine_helpers import identity_model, turning_model
 from catre.data.priors import bundled_prior
 from catre.geometry.rotations import geodesic_angle
 from catre.pipeline import make_refiner
-from test_fit_gate import turning_model
 
 
 def _turning_and_shifting(deg: float = 8.0) -> catre.CATRE:
@@ -75,7 +74,9 @@ def test_refine_frame_holds_by_category_with_and_without_recrop() -> None:
     masks = np.ones((2, H, W), bool)
     R, t, s = np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.7]] * 2), np.array([[0.3, 0.3, 0.3]] * 2)
     for recrop in (False, True):
-        ref = catre.Refiner(turning_model(8.0), fit_gate=False, rot_iters={"camera": 2}, recrop=recrop)
+        ref = catre.Refiner(
+            turning_model(8.0), fit_gate=False, rot_iters={"camera": 2}, recrop=recrop, early_exit=None
+        )
         out = ref.refine_frame(depth, K, masks, ["camera", "bowl"], R, t, s, iters=3)
         assert out.ok.all()
         assert _degrees(out.history, 0, R[0]) == [8, 16, 16]

@@ -40,12 +40,9 @@ large test set moves about one object in thirty, which may or may not fall on th
 reliably catches broken or swapped weights, a broken refiner path or preset and large
 regressions; the held-out numbers of MODEL_CARD.md remain the measure of small ones.
 
-Cost: ``catre refine``'s default, the ``"refine"`` preset, averages 8 point draws per iteration,
-7x the network's work (0.8-1.1 CPU-s per object on one core here, against 0.12-0.15 with 1
-draw): on this set alone that is more than the whole file's budget (about 20 s on 2 cores), and
-the 5-10 objects it would afford are 10-20 points each. It is guarded here with 1 draw, its fit
-gate and its camera rotation hold (``draws`` in its entry below; with 8 draws this set measures
-5°2cm 62.32, IoU75 82.25); ``tests/test_draws.py`` covers the draws.
+Cost: ``catre refine``'s default, the ``"refine"`` preset, averages 4 point draws per iteration
+(the prior encoded once for the 4), about 3x the network's work of one draw; it is guarded as it
+runs (on this set it measures what 1 draw measures). ``tests/test_draws.py`` covers the draws.
 """
 
 from __future__ import annotations
@@ -69,15 +66,17 @@ CATEGORY_WEIGHTS = "catre_synth_256"
 INSTANCE_WEIGHTS = "catre_instance"
 
 #: The category-level presets guarded (:data:`catre.refiner.PRESETS`) with the shipped weights'
-#: registry entry (its camera hold) and the overrides given here: ``refine`` with 1 point draw,
-#: not 8 (8 draws cost 7x the time of the whole file; tests/test_draws.py covers the draws).
+#: registry entry (its camera hold) and the overrides given here.
+#: Every preset runs in fp32 here: ``precision="auto"`` (the gated presets') picks bf16 on CPUs
+#: with native bf16, whose rounding moves borderline objects (module doc); bf16's agreement with
+#: fp32 is tests/test_refiner.py's.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},  # the reference's refinement
-    "refine": {"draws": 1},  # catre refine's preset: fit gate, the camera hold
-    "fast": {},  # catre.Refiner's and catre demo's
+    "paper": {},  # the reference's refinement (fp32 itself)
+    "refine": {"precision": "fp32"},  # catre refine's preset: fit gate, 4 draws, the camera hold
+    "fast": {"precision": "fp32"},  # catre.Refiner's and catre demo's: fit gate, early exit
 }
 #: The instance-level options guarded (:func:`_instance_refiner`): the entry's preset (fast).
-INSTANCE_OPTIONS: dict[str, Any] = {}
+INSTANCE_OPTIONS: dict[str, Any] = {"precision": "fp32"}
 
 #: The sets: ``generate_dataset(out, n_scenes, seed, SynthConfig(**config))``, then the inits
 #: ``perturb_dataset(data, **CATEGORY_INITS)`` / ``perturb_bop(split, models, **INSTANCE_INITS)``.
@@ -104,8 +103,8 @@ MARGIN: dict[str, float] = {"5deg_2cm": 2.0, "iou_75": 2.0, "add_01d": 2.0, "auc
 MEASURED: dict[str, dict[str, float]] = {
     "none": {"5deg_2cm": 27.62, "iou_75": 56.62, "n_gt": 32},
     "paper": {"5deg_2cm": 58.90, "iou_75": 63.51},  # thresholds 56.90, 61.51
-    "refine": {"5deg_2cm": 65.56, "iou_75": 82.25},  # thresholds 63.56, 80.25
-    "fast": {"5deg_2cm": 67.23, "iou_75": 82.25},  # thresholds 65.23, 80.25
+    "refine": {"5deg_2cm": 65.56, "iou_75": 82.25},  # 4 draws; thresholds 63.56, 80.25
+    "fast": {"5deg_2cm": 65.56, "iou_75": 82.25},  # early exit (3 deg, 3 %); thresholds 63.56, 80.25
     "instance_none": {"add_01d": 73.08, "auc": 79.06, "n_gt": 26},
     "instance": {"add_01d": 88.46, "auc": 86.15},  # thresholds 86.46, 85.15
 }

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import catre
-from _refine_helpers import identity_model
+from _refine_helpers import identity_model, turning_model
 from catre.cli.main import main
 from catre.data.inits import match_nearest, read_inits
 from catre.data.nocs import list_frames, read_frame
@@ -111,8 +111,6 @@ def test_tracker_reinitialises(sequence: Path) -> None:
 
 
 def test_the_previous_estimate_competes_in_the_fit_gate(sequence: Path) -> None:
-    from test_fit_gate import turning_model
-
     f0 = _frames(sequence, 1)[0]
     masks = {o.inst_id: f0.mask == o.inst_id for o in f0.objects}
     cats = {o.inst_id: o.category for o in f0.objects}

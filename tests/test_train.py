@@ -31,7 +31,7 @@ def test_shipped_configs_load():
         assert cfg.optim.batch_size == 16 and cfg.optim.iters == 4
     paper = load_config("real275")
     assert paper.model.name == "catre" and paper.optim.epochs == 120 and paper.optim.lr == 1e-4
-    # Stage 2 of the shipped model differs from stage 1 only where MODEL_CARD.md says it does.
+    # Stage 2 of the shipped model differs from stage 1 only where docs/experiments/training.md says it does.
     one, two = load_config("synth_cpu"), load_config("synth_cpu_rot")
     assert two.model.init and two.noise.rot_std_deg == [20, 10, 5, 2.5] and two.optim.iters == 2
     assert two.data == one.data and two.augment == one.augment and two.model.name == one.model.name

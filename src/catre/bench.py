@@ -11,6 +11,7 @@ weights) is measured in the same run so ratios compare like with like.
 
 from __future__ import annotations
 
+import copy
 import multiprocessing as mp
 import os
 import platform
@@ -27,9 +28,12 @@ import numpy as np
 import torch
 
 from .checks import check_count, check_device
+from .geometry.rotations import geodesic_angle
 from .model.catre import CATRE, Pose
 from .model.config import CatreConfig
+from .model.reference import ReferenceCATRE
 from .refiner import Precision, Refiner
+from .train.losses import catre_losses, total_loss
 
 PATHS = ("reference", "fp32", "bf16")
 
@@ -113,8 +117,6 @@ def _sync_for(device: torch.device) -> Callable[[], None]:
 
 # ----------------------------------------------------------------------------- workers
 def _reference(cfg: CatreConfig, state_file: str, device: torch.device) -> torch.nn.Module:
-    from .model.reference import ReferenceCATRE
-
     net = ReferenceCATRE(cfg.n_obs, cfg.n_prior)
     state = torch.load(state_file, map_location="cpu", weights_only=True)
     net.load_state_dict(state, strict=False)  # it also holds the unused norms
@@ -160,9 +162,6 @@ def _inference_worker(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _train_worker(job: dict[str, Any]) -> dict[str, Any]:
-    from .geometry.symmetry import CATEGORIES  # noqa: F401  (import cost outside the timing)
-    from .train.losses import catre_losses, total_loss
-
     torch.set_num_threads(job["threads"])
     device = torch.device(job["device"])
     cfg = CatreConfig.from_dict(job["config"])
@@ -210,11 +209,20 @@ def matmul_peak(
     repeats: int = 5,
 ) -> float:
     """Measured FLOP/s of one large matrix product ``(M, K) @ (K, N)``, ``size = (M, K, N)``
-    (the roofline the network is judged by)."""
+    (the roofline the network is judged by).
+
+    It is timed as every layer of the network runs, ``x @ W^T`` with ``W: (N, K)`` (``F.linear``):
+    the same kernels. Where bf16 is emulated, PyTorch's ``(M, K) @ (K, N)`` bf16 kernel is ~10x
+    slower than its ``x @ W^T`` one, which put the network "above the peak"; in fp32, and with
+    native bf16, the two layouts run at the same speed. The product writes one preallocated
+    output: a fresh 64 MB result is page-faulted in on every call on a CPU (glibc hands blocks
+    that large back to the OS), a cost of the allocator, not of the product (~10 % on AVX2).
+    """
     M, K, N = size
     a = torch.randn(M, K, device=device, dtype=dtype)
-    b = torch.randn(K, N, device=device, dtype=dtype)
-    dt = _median_time(lambda: torch.mm(a, b), 2, repeats, _sync_for(device))
+    w = torch.randn(N, K, device=device, dtype=dtype)
+    out = torch.empty(M, N, device=device, dtype=dtype)
+    dt = _median_time(lambda: torch.mm(a, w.t(), out=out), 2, repeats, _sync_for(device))
     return 2.0 * M * K * N / dt
 
 
@@ -258,8 +266,6 @@ class BenchResult:
 def pose_difference(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> dict[str, float]:
     """Median/max rotation (deg) and translation (mm) differences of two ``(R, t, s)`` batches,
     ``R: (B, 3, 3)``, ``t: (B, 3)`` metres (``s`` is not compared)."""
-    from .geometry.rotations import geodesic_angle
-
     rot = np.degrees(geodesic_angle(np.asarray(a[0], np.float64), np.asarray(b[0], np.float64)))
     tra = np.linalg.norm(np.asarray(a[1], np.float64) - np.asarray(b[1], np.float64), axis=-1) * 1000
     return {
@@ -368,8 +374,6 @@ def _reference_compatible(cfg: CatreConfig) -> bool:
 
 
 def _precision_difference(net: CATRE, n: int, iters: int, device: torch.device) -> dict[str, float]:
-    import copy
-
     obs, prior, pose = synthetic_inputs(net.config, n, seed=3)
     obs, prior = obs.to(device), prior.to(device)
     pose = Pose(*(x.to(device) for x in pose))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_icp_args, add_model_args
+from .common import add_icp_args, add_model_args, icp_options, load_model, print_refine_report
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -62,8 +62,6 @@ def _no_baseline(p: argparse.ArgumentParser) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from catre.pipeline import make_refiner, refine_dataset
-
-    from .common import icp_options, load_model, print_refine_report
 
     opts = icp_options(args) if args.baseline == "icp" else {}
     if opts and opts["icp_max_iter"] < 1:  # type: ignore[operator]

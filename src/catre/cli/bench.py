@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from .common import add_model_args
+from .common import add_model_args, load_model
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -32,8 +32,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from catre.bench import format_table, run_benchmark
-
-    from .common import load_model
 
     try:
         net = load_model(args)[0]

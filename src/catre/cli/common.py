@@ -121,8 +121,9 @@ def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = 
         choices=PRESET_NAMES,
         default=None,
         help=f"named options (catre.refiner.PRESETS; default {default}, paper with --official): paper = the "
-        "reference (last iteration, one draw, every rotation); refine = fit gate, 8 point draws, the "
-        "weights' rotation hold; fast = fit gate, one draw; track = fit gate with the previous estimate",
+        "reference (last iteration, one draw, every rotation, fp32); refine = fit gate, 4 point draws, the "
+        "weights' rotation hold; fast = fit gate, one draw, early exit; track = one iteration, fit gate "
+        "with the previous estimate (all but paper: bf16 where native)",
     )
     g.add_argument(
         "--fit-gate",
@@ -155,6 +156,16 @@ def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = 
             help="with the fit gate, a tracked object's previous estimate competes too: it is kept until "
             "an iteration fits better",
         )
+    ex = g.add_mutually_exclusive_group()
+    ex.add_argument(
+        "--early-exit",
+        nargs=2,
+        type=float,
+        metavar=("DEG", "FRAC"),
+        help="stop iterating an object once an iteration turned it by less than DEG degrees and moved "
+        "its centre and size each by less than FRAC of its box diagonal",
+    )
+    ex.add_argument("--no-early-exit", action="store_true", help="every object runs every iteration")
     g.add_argument(
         "--precision",
         choices=("fp32", "bf16", "auto"),
@@ -190,6 +201,7 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
         "rot_iters": _rot_iters(args.rot_iters),
         "gate_init": getattr(args, "gate_init", None),
         "precision": args.precision,
+        "early_exit": _early_exit(args),
         "seed": getattr(args, "seed", None),
         "recrop": True if getattr(args, "recrop", False) else None,
         "remove_plane": True if getattr(args, "remove_plane", False) else None,
@@ -198,14 +210,24 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
         flags["fit_gate"] = False
     if flags["gate_init"] is None and flags["fit_gate"] is False:
         flags["gate_init"] = False
-    return get_options(preset, **{k: v for k, v in flags.items() if v is not None})
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    if getattr(args, "no_early_exit", False) or (flags["recrop"] and flags["early_exit"] is None):
+        overrides["early_exit"] = None
+    return get_options(preset, **overrides)
+
+
+def _early_exit(args: argparse.Namespace) -> tuple[float, float] | None:
+    given = getattr(args, "early_exit", None)
+    return None if given is None else (given[0], given[1])
 
 
 def catre_flags_given(args: argparse.Namespace) -> list[str]:
     """The CATRE-only flags given on the command line (refused with a baseline method)."""
     names = {"preset": "--preset", "fit_gate": "--fit-gate", "draws": "--draws", "rot_iters": "--rot-iters",
-             "gate_init": "--gate-init", "precision": "--precision"}  # fmt: skip
-    return [flag for k, flag in names.items() if getattr(args, k, None) is not None]
+             "gate_init": "--gate-init", "precision": "--precision",
+             "early_exit": "--early-exit"}  # fmt: skip
+    given = [flag for k, flag in names.items() if getattr(args, k, None) is not None]
+    return [*given, "--no-early-exit"] if getattr(args, "no_early_exit", False) else given
 
 
 def icp_options(args: argparse.Namespace) -> dict[str, object]:

@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_model_args, add_observation_args, add_refine_args, refine_options
+import catre
+
+from .common import add_model_args, add_observation_args, add_refine_args, load_model, refine_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -45,8 +47,6 @@ def demo_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
     from catre.model import build_model, load_pretrained
     from catre.model.pretrained import get_entry
 
-    from .common import load_model
-
     if args.ckpt or args.official or args.random_weights or args.pretrained:
         kinds = (("checkpoint", args.ckpt), ("official", args.official), ("random", args.random_weights))
         kind = next((k for k, v in kinds if v), args.pretrained)
@@ -62,7 +62,6 @@ def demo_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    import catre
     from catre.pipeline import run_demo
     from catre.viz.draw import save_annotated
 

@@ -7,6 +7,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from catre import __version__
+
 # Each entry names a module in catre.cli that defines ``add_parser(subparsers)``;
 # ``add_parser`` must set ``func`` (a callable taking the parsed args) via set_defaults.
 # Modules are imported lazily so ``catre --help`` stays fast.
@@ -26,8 +28,6 @@ SUBCOMMANDS: tuple[str, ...] = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from catre import __version__
-
     parser = argparse.ArgumentParser(
         prog="catre",
         description="Category-level 9-DoF object pose refinement and tracking (CATRE).",

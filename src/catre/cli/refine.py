@@ -17,6 +17,8 @@ from .common import (
     add_priors_arg,
     add_refine_args,
     catre_flags_given,
+    icp_options,
+    load_model,
     load_priors_arg,
     print_refine_report,
     refine_options,
@@ -86,8 +88,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from catre.pipeline import make_refiner, refine_bop, refine_dataset
-
-    from .common import icp_options, load_model
 
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")

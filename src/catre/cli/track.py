@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import argparse
 
+import catre
+
 from .common import (
     add_model_args,
     add_observation_args,
     add_priors_arg,
     add_refine_args,
+    load_model,
     load_priors_arg,
     refine_options,
 )
@@ -25,7 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="sequence root (scene_k/XXXX_*) or one scene directory")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--iters", type=int, default=None, help="iterations per frame (default: the model's)")
+    p.add_argument(
+        "--iters", type=int, default=None, help="iterations per frame (default: the preset's; track: 1)"
+    )
     src = p.add_mutually_exclusive_group()
     src.add_argument(
         "--jitter",
@@ -65,11 +70,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import catre
     from catre.eval.tracking import tracking_table
     from catre.pipeline import track_sequences
-
-    from .common import load_model
 
     if args.iters is not None and args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")

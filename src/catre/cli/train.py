@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+from importlib import resources
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,8 +28,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _shipped_configs() -> list[str]:
     """The config names shipped in ``catre/configs``."""
-    from importlib import resources
-
     return sorted(
         f.name[:-5]
         for f in resources.files("catre").joinpath("configs").iterdir()
@@ -46,8 +46,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     device = args.device
     if device.startswith("cuda") and ":" not in device:
-        import os
-
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
     res = Trainer(cfg, resume=args.resume, max_minutes=args.max_minutes, device=device).run()
     state = "finished" if res.final else "stopped (resume with --resume)"

@@ -1,4 +1,4 @@
-# Stage 8 of the shipped catre_synth_256 (MODEL_CARD.md): stage 6 fine-tuned so that a pose that is
+# Stage 8 of the shipped catre_synth_256 (docs/experiments/training.md): stage 6 fine-tuned so that a pose that is
 # already right stays right. Started at the truth, the stage-6 network walked 0.5-0.6 degrees further
 # away with every iteration (scripts/fixed_point_probe.py): some inits now sit exactly at the truth
 # (zero rotation / translation noise levels) and the point-matching loss, whose gradient does not

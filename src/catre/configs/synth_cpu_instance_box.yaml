@@ -2,7 +2,7 @@
 # corners of the object's tight box as the prior). Same data and recipe as
 # synth_cpu_instance.yaml, shorter. The unseen-category study trains it on one group of shapes
 # only, e.g. `catre train synth_cpu_instance_box data.include_categories=[can,bottle] --out ...`
-# (MODEL_CARD.md, "Instance level").
+# (docs/experiments/instance_level.md).
 model:
   name: catre_instance_256_box
   init: src/catre/assets/weights/catre_synth_256.pt

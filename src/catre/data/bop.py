@@ -30,6 +30,7 @@ from ..checks import check_rotations
 from .camera import Intrinsics
 from .depth import load_depth
 from .io import load_json
+from .priors import fps_prior, resolve_prior
 from .types import Frame, ObjectAnnotation, ReadReport
 
 if TYPE_CHECKING:
@@ -276,8 +277,6 @@ def bop_instance_prior(
         info: the object's ``models_info`` entry.
         n: points (the network's N_p).
     """
-    from .priors import fps_prior, resolve_prior
-
     rng = np.random.default_rng(seed)
     if isinstance(model, np.ndarray):
         pts = np.asarray(model, dtype=np.float64)

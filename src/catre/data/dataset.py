@@ -175,8 +175,8 @@ class InitNoise:
             sees a size error worth correcting.
         yaw_prob: share of samples whose rotation noise turns about the object's own y (up) axis
             instead of a random axis (same angle std). The reference's random axes leave the
-            rotation about the up axis unlearned for camera, laptop and mug (MODEL_CARD.md,
-            "Rotation about the up axis"). It also draws symmetric objects, for which such a
+            rotation about the up axis unlearned for camera, laptop and mug (docs/experiments/
+            up_axis_rotation.md). It also draws symmetric objects, for which such a
             turn carries no loss.
     """
 

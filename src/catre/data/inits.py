@@ -38,6 +38,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in geometry; kept public here
+from .bop import model_to_box_translation
+from .bop_results import group_by_image, read_bop_results
+from .io import load_pickle
+from .results import decode_rle, read_init_json, read_results_dir
 from .types import Frame, ObjectAnnotation
 
 __all__ = [
@@ -71,7 +76,6 @@ PRED_INST_IDS_KEY = "pred_inst_ids"
 PRED_MASKS_RLE_KEY = "pred_masks_rle"
 
 MaskSource = Literal["own", "named", "box", "nearest"]
-Box = tuple[int, int, int, int]
 
 
 @dataclass(eq=False)
@@ -167,27 +171,6 @@ def object_seed(seed: int, frame_id: str, index: int) -> list[int]:
     return [int(seed) & 0xFFFFFFFF, zlib.crc32(str(frame_id).encode()), int(index)]
 
 
-# ----------------------------------------------------------------------------- 2D boxes
-def mask_box(mask: np.ndarray) -> Box | None:
-    """``(y1, x1, y2, x2)`` of an ``(H, W)`` mask's pixels (exclusive max, as the NOCS boxes);
-    None when the mask is empty."""
-    ys, xs = np.nonzero(np.asarray(mask))
-    if not len(ys):
-        return None
-    return int(ys.min()), int(xs.min()), int(ys.max()) + 1, int(xs.max()) + 1
-
-
-def box_iou_2d(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two ``(y1, x1, y2, x2)`` boxes (0 when they do not overlap or are empty)."""
-    h = min(a[2], b[2]) - max(a[0], b[0])
-    w = min(a[3], b[3]) - max(a[1], b[1])
-    if h <= 0 or w <= 0:
-        return 0.0
-    inter = h * w
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 # ----------------------------------------------------------------------------- readers
 def _from_annotation(o: ObjectAnnotation, source: str, index: int, gt_id: int | None) -> InitObject:
     return InitObject(
@@ -218,8 +201,6 @@ def _instance_id(v: object, where: str) -> int:
 
 def _result_masks(extra: Mapping[str, Any], n: int, where: str) -> list[np.ndarray | None]:
     """The masks a results dict carries for its n predictions (``pred_masks`` / ``pred_masks_rle``)."""
-    from .results import decode_rle
-
     if PRED_MASKS_RLE_KEY in extra:
         rles = extra[PRED_MASKS_RLE_KEY]
         if not isinstance(rles, Sequence) or len(rles) != n:
@@ -242,8 +223,6 @@ def read_inits(path: str | os.PathLike[str]) -> list[InitFrame]:
         ValueError: a malformed file (the message names it), a result that names no frame, or
             two entries for the same frame.
     """
-    from .results import read_init_json, read_results_dir
-
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"init file not found: {p}")
@@ -298,8 +277,6 @@ def missing_results(path: str | os.PathLike[str]) -> tuple[Path, int, list[str]]
     has frames. Returns ``(init path, frames in the init, missing results file names)``, or None
     when nothing is missing, ``path`` is not such a folder or the init file is not found.
     """
-    from .io import load_pickle
-
     p = Path(path)
     files = sorted(p.glob("results_*.pkl")) if p.is_dir() else []
     if not files:
@@ -327,9 +304,6 @@ def read_bop_inits(
     Raises:
         ValueError: the CSV is malformed or empty, or names an obj_id ``infos`` lacks.
     """
-    from .bop import model_to_box_translation
-    from .bop_results import group_by_image, read_bop_results
-
     rows = read_bop_results(path)
     if not rows:
         raise ValueError(f"{path}: holds no estimates")

@@ -33,10 +33,16 @@ from typing import Literal
 
 import numpy as np
 from scipy import ndimage
+from tqdm import tqdm
 
+from ..geometry.boxes import mask_box
+from . import nocs
+from .bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
+from .bop_results import BopEstimate, write_bop_results
 from .dataset import InitNoise
-from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, mask_box, object_seed, results_name
+from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, results_name
 from .masks import MaskNoise, corrupt_mask
+from .results import ImageResult, encode_rle, write_init_json, write_results_pkl
 from .types import Frame, ObjectAnnotation
 
 __all__ = [
@@ -499,11 +505,6 @@ def perturb_dataset(
     ``catre eval nocs`` would count them) unless ``overwrite``, which deletes those files first;
     likewise an existing JSON file.
     """
-    from tqdm import tqdm
-
-    from . import nocs
-    from .results import ImageResult, encode_rle, write_init_json, write_results_pkl
-
     if fmt not in ("results", "json"):
         raise ValueError(f"fmt must be 'results' or 'json', got {fmt!r}")
     prof = profile_by_name(profile, multiplier)
@@ -569,11 +570,6 @@ def perturb_bop(
     the pose of the model origin (mm); ``score`` falls with the error, ``time`` is -1.
     ``multiplier`` scales the rotation and translation stds.
     """
-    from tqdm import tqdm
-
-    from .bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
-    from .bop_results import BopEstimate, write_bop_results
-
     if profile not in BOP_PROFILES:
         raise ValueError(f"unknown BOP profile {profile!r}; known: {', '.join(sorted(BOP_PROFILES))}")
     m = _check_multiplier(multiplier)

@@ -21,6 +21,9 @@ from pathlib import Path
 import fpsample
 import numpy as np
 
+from catre.geometry.boxes import box_axes, box_corners, model_box
+from catre.geometry.symmetry import CATEGORIES
+
 from .io import load_pickle
 from .observation import sample_points
 
@@ -40,9 +43,6 @@ BUNDLED_PRIORS = "assets/priors/priors.npz"
 
 
 def _categories() -> tuple[str, ...]:
-    # Imported lazily so that `catre.data` stays light and does not need geometry at import time.
-    from catre.geometry.symmetry import CATEGORIES
-
     return tuple(CATEGORIES)
 
 
@@ -146,8 +146,6 @@ def box_prior() -> np.ndarray:
 
     Corner order is that of :func:`catre.geometry.boxes.box_corners`.
     """
-    from catre.geometry.boxes import box_corners
-
     return np.asarray(box_corners(np.ones(3)), dtype=np.float32)
 
 
@@ -159,8 +157,6 @@ def axes_prior(length: float = 0.5) -> np.ndarray:
     they are the centres of the object box's +x, +y, +z faces. ``length=1`` is the literal
     "unit axes scaled by size" reading of the paper.
     """
-    from catre.geometry.boxes import box_axes
-
     if not (np.isfinite(length) and length > 0):
         raise ValueError(f"length must be positive, got {length}")
     return np.asarray(box_axes(np.ones(3), length=length), dtype=np.float32)
@@ -192,8 +188,6 @@ def instance_prior(points: np.ndarray, kind: str = "fps", n: int = 128, seed: in
     Returns:
         (n, 3) float32, metres, model frame.
     """
-    from catre.geometry.boxes import box_corners, model_box
-
     p = _check_shape_array(points, "model points")
     if kind == "fps":
         return _resample(p, n, np.random.default_rng(seed)).astype(np.float32)

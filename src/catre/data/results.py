@@ -32,10 +32,10 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from ..checks import ROTATION_ATOL
+from ..geometry.boxes import mask_box
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
 from ..geometry.transforms import pose_from_srt
-from .inits import mask_box
 from .io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
 from .types import ObjectAnnotation, ReadReport
 

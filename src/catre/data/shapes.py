@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from catre.geometry.symmetry import CATEGORIES
 
@@ -582,8 +583,6 @@ def point_model_to_shape(model: PointModel, nocs_scale: float | None = None) -> 
         nocs_scale: metres per normalised unit; default: from ``model.abs_size`` when known,
             else the category's mean REAL275 diagonal.
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(model.points, dtype=float)
     norm_size = 2 * np.abs(pts).max(axis=0)
     if nocs_scale is None:

@@ -53,6 +53,7 @@ from .camera import REAL275, Intrinsics
 from .io import atomic_write_bytes, atomic_write_text, load_pickle
 from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
+from .synth_bop import bop_frame_done, finish_bop, write_bop_frame, write_bop_models
 
 __all__ = [
     "FrameData",
@@ -592,8 +593,6 @@ def _model_points(shape: ShapeModel, seed: int, n: int = 1024) -> np.ndarray:
 
 
 def _work_bop(task: tuple[int, int]) -> dict[str, Any]:
-    from .synth_bop import bop_frame_done, write_bop_frame, write_bop_models
-
     k, f = task
     out, seed, cfg = _STATE["out"], _STATE["seed"], _STATE["config"]
     if bop_frame_done(out, k, f).is_file():
@@ -703,8 +702,6 @@ def generate_dataset(
         models.update(r["models"])
     names = sorted(models)
     if cfg.layout == "bop":
-        from .synth_bop import finish_bop
-
         finish_bop(out, n_scenes, cfg.frames_per_scene)
 
     def fresh(a: np.ndarray, dtype: type) -> np.ndarray:

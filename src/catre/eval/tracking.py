@@ -23,6 +23,8 @@ from typing import Any, Literal
 import numpy as np
 
 from ..data.inits import match_nearest
+from ..data.io import natural_key
+from ..data.results import ImageResult, result_from_dict
 from ..geometry.boxes import aabb_iou_3d, transform_box
 from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric, y_symmetry_rotations
 from .pose import rotation_error_deg, translation_error_cm
@@ -235,9 +237,6 @@ def pair_tracking_results(results: Iterable[Mapping[str, Any] | Any]) -> Trackin
         ValueError: a file names one track twice in a frame, or a track id's gt object has
         another class than the prediction (the file contradicts itself).
     """
-    from ..data.io import natural_key
-    from ..data.results import ImageResult, result_from_dict
-
     parsed = [r if isinstance(r, ImageResult) else result_from_dict(r) for r in results]
     names = [
         r.frame_id or (str(r.source) if r.source is not None else f"image {i}") for i, r in enumerate(parsed)

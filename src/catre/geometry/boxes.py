@@ -1,10 +1,13 @@
-"""Object boxes: corners, axis points and the axis-aligned 3D IoU of the NOCS protocol.
+"""Object boxes: corners, axis points and the axis-aligned 3D IoU of the NOCS protocol, and the
+2D pixel boxes of masks (:func:`mask_box`, :func:`box_iou_2d`).
 
-Like :mod:`catre.geometry.transforms`, every function accepts numpy arrays or torch
-tensors (torch if any argument is a tensor).
+Like :mod:`catre.geometry.transforms`, every 3D function accepts numpy arrays or torch
+tensors (torch if any argument is a tensor); the 2D ones take numpy arrays and sequences.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -12,7 +15,20 @@ import torch
 from .rotations import check_trailing_shape
 from .transforms import Array, as_backend_array, object_to_camera, torch_target
 
-__all__ = ["BOX_CORNER_SIGNS", "aabb_iou_3d", "box_axes", "box_corners", "model_box", "transform_box"]
+__all__ = [
+    "BOX_CORNER_SIGNS",
+    "Box",
+    "aabb_iou_3d",
+    "box_axes",
+    "box_corners",
+    "box_iou_2d",
+    "mask_box",
+    "model_box",
+    "transform_box",
+]
+
+#: A 2D box ``(y1, x1, y2, x2)`` in pixels, exclusive max (the NOCS / SPD order).
+Box = tuple[int, int, int, int]
 
 #: Corner sign pattern of NOCS ``get_3d_bbox`` (hughw19/NOCS_CVPR2019 utils.py), row i =
 #: signs of corner i; corners are ``BOX_CORNER_SIGNS * size / 2``.
@@ -113,3 +129,24 @@ def aabb_iou_3d(corners1: Array, corners2: Array) -> Array:
     union = (hi1 - lo1).prod(-1) + (hi2 - lo2).prod(-1) - inter
     safe = torch.where(union > 0, union, torch.ones_like(union))
     return torch.where(union > 0, inter / safe, torch.zeros_like(union))
+
+
+# ----------------------------------------------------------------------------- 2D pixel boxes
+def mask_box(mask: np.ndarray) -> Box | None:
+    """``(y1, x1, y2, x2)`` of an ``(H, W)`` mask's pixels (exclusive max, as the NOCS boxes);
+    None when the mask is empty."""
+    ys, xs = np.nonzero(np.asarray(mask))
+    if not len(ys):
+        return None
+    return int(ys.min()), int(xs.min()), int(ys.max()) + 1, int(xs.max()) + 1
+
+
+def box_iou_2d(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two ``(y1, x1, y2, x2)`` boxes (0 when they do not overlap or are empty)."""
+    h = min(a[2], b[2]) - max(a[0], b[0])
+    w = min(a[3], b[3]) - max(a[1], b[1])
+    if h <= 0 or w <= 0:
+        return 0.0
+    inter = h * w
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0

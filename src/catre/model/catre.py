@@ -41,12 +41,19 @@ def focalize(
     Returns ``O_hat = O - t`` and ``P_hat = R (s * p)``; with ``centre=False`` (the
     no-focalization ablation) ``O`` and ``R (s * p) + t``. ``scale=False`` (instance level: the
     prior is the model's points in metres) gives ``P_hat = R p``.
+
+    Point draws: ``obs`` may hold ``D`` draws of each of the ``B`` objects, draw-major (row
+    ``j * B + i`` is draw ``j`` of object ``i``), with ``pose`` tiled the same way (every draw of
+    an object at the same pose); the prior, which does not depend on the draw, is then focalized
+    once per object with the first ``B`` poses.
     """
-    prior = prior * pose.s[:, None, :] if scale else prior
-    prior_hat = torch.matmul(prior, pose.R.transpose(1, 2))
+    B = prior.shape[0]
+    prior_pose = pose if pose.R.shape[0] == B else Pose(*(x[:B] for x in pose))
+    prior = prior * prior_pose.s[:, None, :] if scale else prior
+    prior_hat = torch.matmul(prior, prior_pose.R.transpose(1, 2))
     if centre:
         return obs - pose.t[:, None, :], prior_hat
-    return obs, prior_hat + pose.t[:, None, :]
+    return obs, prior_hat + prior_pose.t[:, None, :]
 
 
 def apply_deltas(pose: Pose, deltas: Deltas) -> Pose:
@@ -95,9 +102,10 @@ class CATRE(nn.Module):
             nn.init.normal_(self.ts_head.fc_s.weight, std=0.01)
 
     def encode(self, obs_hat: torch.Tensor, prior_hat: torch.Tensor):
-        """Encode both clouds: returns ``(point_o, glob_o), (point_p, glob_p)``."""
+        """Encode both clouds: returns ``(point_o, glob_o), (point_p, glob_p)``, each with the
+        batch of its input (``obs_hat`` may hold several draws per prior: :func:`focalize`)."""
         if self.prior_net is None and obs_hat.shape[1] == prior_hat.shape[1]:
-            # One encoder pass over 2B clouds: larger matrix products, half the kernel launches.
+            # One encoder pass over all clouds: larger matrix products, half the kernel launches.
             point, glob = self.pcl_net(torch.cat([obs_hat, prior_hat], dim=0))
             B = obs_hat.shape[0]
             return (point[:B], glob[:B]), (point[B:], glob[B:])
@@ -108,6 +116,10 @@ class CATRE(nn.Module):
         """One iteration on focalized inputs.
 
         ``obs_hat: (B, N_o, 3)``, ``prior_hat: (B, N_p, 3)``, ``s_init: (B, 3)`` -> :class:`Deltas`.
+        Point draws: ``obs_hat`` and ``s_init`` may hold ``D * B`` rows, ``D`` draws of each object
+        draw-major (:func:`focalize`); the prior is then encoded once per object, not once per
+        draw, and its features are shared by the draws (a draw's output is the same as with the
+        prior repeated).
         """
         cfg = self.config
         if obs_hat.shape[1] != cfg.n_obs or prior_hat.shape[1] != cfg.n_prior:
@@ -115,9 +127,20 @@ class CATRE(nn.Module):
                 f"the network expects {cfg.n_obs} observed and {cfg.n_prior} prior points, got "
                 f"{obs_hat.shape[1]} and {prior_hat.shape[1]}"
             )
+        n_obs, n_prior = obs_hat.shape[0], prior_hat.shape[0]
+        draws = 1
+        if n_obs != n_prior:  # (a static check under torch.export, whose batches share one symbol)
+            draws = n_obs // n_prior if n_prior > 0 else 0
+            if draws < 1 or draws * n_prior != n_obs:
+                raise ValueError(
+                    f"obs_hat holds {n_obs} clouds for {n_prior} priors: a whole number of draws per "
+                    "prior is needed"
+                )
         # Every layer casts its input to its own weights' dtype, so a bf16 copy of the network
         # (bf16_copy) runs without per-call weight casts; poses stay fp32 outside.
         (point_o, glob_o), (point_p, glob_p) = self.encode(obs_hat, prior_hat)
+        if draws > 1:  # every draw of an object sees its one prior encoding
+            point_p, glob_p = point_p.repeat(draws, 1, 1), glob_p.repeat(draws, 1)
         # Max over points of [global ; point] is [global ; max of point].
         pooled = [glob_o, point_o.amax(dim=1)]
         if cfg.ts_prior_feature:
@@ -160,23 +183,34 @@ class CATRE(nn.Module):
         the reference's training. ``chunk``: run at most this many objects through all the
         iterations at a time (objects are independent, so results do not change); chunks of a
         few thousand points keep every activation in cache, which on a CPU is worth ~2x.
+
+        Point draws (``obs`` with ``D * B`` rows for ``B`` priors, draw-major, ``pose`` tiled:
+        :func:`focalize`): one iteration only, since the next pose is the caller's mean of the
+        draws; a chunk then holds every draw of ``chunk // D`` objects.
         """
         iters = self.config.iters if iters is None else iters
         if iters < 1:
             raise ValueError(f"iters must be >= 1, got {iters}")
-        B = obs.shape[0]
-        if chunk is not None and 0 < chunk < B:
+        B = prior.shape[0]
+        D = obs.shape[0] // max(B, 1)
+        if D > 1 and iters != 1:
+            raise ValueError(f"iters: point draws ({D} per prior) run one iteration per call, got {iters}")
+        per = max(1, chunk // D) if chunk is not None and chunk > 0 else B
+        if per < B:  # draw-major rows: object i's draws are rows i, B + i, 2B + i, ...
+
+            def rows(x: torch.Tensor, i: int) -> torch.Tensor:  # every draw of objects i .. i + per
+                return x.unflatten(0, (D, B))[:, i : i + per].flatten(0, 1)
+
+            def join(xs: list[torch.Tensor]) -> torch.Tensor:
+                return torch.cat([x.unflatten(0, (D, -1)) for x in xs], dim=1).flatten(0, 1)
+
             parts = [
                 self.iterate(
-                    obs[i : i + chunk],
-                    prior[i : i + chunk],
-                    Pose(*(x[i : i + chunk] for x in pose)),
-                    iters,
-                    detach,
+                    rows(obs, i), prior[i : i + per], Pose(*(rows(x, i) for x in pose)), iters, detach
                 )
-                for i in range(0, B, chunk)
+                for i in range(0, B, per)
             ]
-            return [Pose(*(torch.cat([p[k][j] for p in parts]) for j in range(3))) for k in range(iters)]
+            return [Pose(*(join([p[k][j] for p in parts]) for j in range(3))) for k in range(iters)]
         poses = []
         for _ in range(iters):
             if detach:

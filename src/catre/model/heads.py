@@ -148,7 +148,7 @@ class TSHead(nn.Module):
         In metres ``s_init`` (~0.1) is about 100x smaller than the pooled features, so its
         first-layer weights must grow ~100x before the head can subtract it from the size it reads
         off the cloud; at lr 1e-4 that takes longer than any training here and the size deltas
-        stay near zero (MODEL_CARD.md, "Why the size was not refined"). With a gain the in-memory
+        stay near zero (docs/experiments/size_gain.md). With a gain the in-memory
         weights of those columns are divided by it; :meth:`state_dict` multiplies them back, so
         every file holds the paper's parametrization and loading divides again.
         """

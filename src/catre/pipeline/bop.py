@@ -45,8 +45,38 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
 
+from ..data.bop import (
+    bop_instance_prior,
+    box_to_model_translation,
+    list_bop_frames,
+    load_bop_mesh,
+    load_bop_model,
+    load_bop_prior_source,
+    load_models_info,
+    read_bop_frame,
+    read_bop_gt,
+    read_bop_scene,
+)
+from ..data.bop_results import (
+    BopEstimate,
+    group_by_image,
+    read_bop_results,
+    read_bop_targets,
+    write_bop_results,
+)
+from ..data.depth import load_depth
+from ..data.inits import prepare_output_dir, read_bop_inits
+from ..data.io import atomic_write_text
+from ..data.types import ReadReport
+from ..eval.bop import symmetry_transforms
+from ..eval.bop_protocol import BOP_ERRORS, BopObjectModel, BopReport, evaluate_image
+from ..eval.pose import add, add_accuracy, adds, auc_add
+from ..geometry.symmetry import CATEGORIES
 from ..refiner import FrameRefiner, Refiner
+from ..viz.draw import save_annotated
 from .refine import RefineReport, refine_inits
 
 __all__ = ["AddReport", "BopEvalReport", "evaluate_add", "evaluate_bop", "parse_categories", "refine_bop"]
@@ -59,8 +89,6 @@ def parse_categories(items: Sequence[str] | None, known_ids: Sequence[int]) -> d
         ValueError: a malformed item, an obj_id absent from ``known_ids`` (models_info), a name
             that is not a bundled category, or an obj_id given twice.
     """
-    from ..geometry.symmetry import CATEGORIES
-
     out: dict[int, str] = {}
     for item in items or []:
         oid_s, sep, name = item.partition("=")
@@ -84,8 +112,6 @@ def _instance_priors(
     models_dir: Path, infos: Mapping[int, Any], obj_ids: set[int], n: int, seed: int
 ) -> dict[int, np.ndarray]:
     """``{obj_id: (n, 3) prior}`` from each object's own model (a mesh, or a point-cloud PLY)."""
-    from ..data.bop import bop_instance_prior, load_bop_prior_source
-
     return {
         oid: bop_instance_prior(
             load_bop_prior_source(models_dir / f"obj_{oid:06d}.ply"), infos[oid], n, seed=seed
@@ -119,21 +145,6 @@ def refine_bop(
         FileNotFoundError / ValueError: missing directories or files, a malformed CSV, obj_ids
         without a models_info entry, ``prior="category"`` without a category for every object.
     """
-    from tqdm import tqdm
-
-    from ..data.bop import (
-        box_to_model_translation,
-        list_bop_frames,
-        load_models_info,
-        read_bop_frame,
-        read_bop_scene,
-    )
-    from ..data.bop_results import BopEstimate, write_bop_results
-    from ..data.inits import prepare_output_dir, read_bop_inits
-    from ..data.io import atomic_write_text
-    from ..data.types import ReadReport
-    from ..viz.draw import save_annotated
-
     if prior not in ("instance", "box", "category"):
         raise ValueError(f"prior must be 'instance', 'box' or 'category', got {prior!r}")
     if refiner.instance and prior == "category":
@@ -296,10 +307,6 @@ class BopEvalReport:
 
 def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[int, Any]:
     """The evaluation's view of each needed object, in mm."""
-    from ..data.bop import load_bop_mesh, load_bop_model, load_models_info
-    from ..eval.bop import symmetry_transforms
-    from ..eval.bop_protocol import BopObjectModel
-
     info_p = models_dir / "models_info.json"
     infos = load_models_info(info_p)
     missing = sorted(obj_ids - set(infos))
@@ -322,8 +329,6 @@ def _bop_models(models_dir: Path, obj_ids: set[int], with_mesh: bool) -> dict[in
 
 
 def _image_width(scene_dir: Path, im_id: int) -> int:
-    from PIL import Image
-
     for sub in ("depth", "rgb", "gray"):
         for ext in (".png", ".jpg", ".tif"):
             p = scene_dir / sub / f"{im_id:06d}{ext}"
@@ -358,13 +363,6 @@ def evaluate_bop(
     Raises:
         FileNotFoundError / ValueError: missing or malformed inputs, no gt to evaluate.
     """
-    from tqdm import tqdm
-
-    from ..data.bop import list_bop_frames, read_bop_gt, read_bop_scene
-    from ..data.bop_results import group_by_image, read_bop_results, read_bop_targets
-    from ..data.depth import load_depth
-    from ..eval.bop_protocol import BOP_ERRORS, BopReport, evaluate_image
-
     split, models_dir = Path(data), Path(models)
     if not split.is_dir():
         raise FileNotFoundError(f"--data directory not found: {split}")
@@ -466,12 +464,6 @@ def evaluate_add(
     failure. Errors in mm on the model's vertices; recall at 0.1 x the model diameter and the AUC
     of the accuracy curve for thresholds 0-100 mm (:func:`catre.eval.pose.auc_add`).
     """
-    from tqdm import tqdm
-
-    from ..data.bop import list_bop_frames, read_bop_gt, read_bop_scene
-    from ..data.bop_results import group_by_image, read_bop_results
-    from ..eval.pose import add, add_accuracy, adds, auc_add
-
     split, models_dir = Path(data), Path(models)
     if not split.is_dir():
         raise FileNotFoundError(f"--data directory not found: {split}")

@@ -13,6 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..data.perturb import perturb_objects
+from ..data.synth import SynthConfig, make_scene, render_frame
+from ..data.types import ObjectAnnotation
+from ..eval.nocs import iou_3d_nocs
+from ..eval.pose import rotation_error_deg, translation_error_cm
+from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric
+from ..geometry.transforms import compose_rt
 from ..refiner import FrameRefineResult, Refiner
 
 __all__ = ["DemoReport", "run_demo"]
@@ -54,10 +61,6 @@ class DemoReport:
 def _errors(
     R: np.ndarray, t: np.ndarray, s: np.ndarray, gt: tuple[np.ndarray, ...], sym: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from ..eval.nocs import iou_3d_nocs
-    from ..eval.pose import rotation_error_deg, translation_error_cm
-    from ..geometry.transforms import compose_rt
-
     Rg, tg, sg = gt
     iou = [iou_3d_nocs(compose_rt(R[i], t[i]), compose_rt(Rg[i], tg[i]), s[i], sg[i], bool(sym[i]))
            for i in range(len(R))]  # fmt: skip
@@ -83,11 +86,6 @@ def run_demo(
     Raises:
         ValueError: a bad argument, or a scene without visible / detected objects (naming it).
     """
-    from ..data.perturb import perturb_objects
-    from ..data.synth import SynthConfig, make_scene, render_frame
-    from ..data.types import ObjectAnnotation
-    from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric
-
     cats = tuple(categories) if categories else CATEGORIES
     bad = [c for c in cats if c not in CATEGORIES]
     if bad:

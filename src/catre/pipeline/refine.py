@@ -36,23 +36,27 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from tqdm import tqdm
 
 from ..baselines import IcpRefiner, NoRefiner
 from ..data.inits import (
     InitFrame,
     init_masks,
-    mask_box,
     object_seed,
     output_name,
     poses_of,
     prepare_output_dir,
     read_inits,
 )
+from ..data.nocs import list_frames, read_frame
 from ..data.observation import FailReason
-from ..data.types import Frame
+from ..data.results import ImageResult, result_to_dict, write_results_pkl
+from ..data.types import Frame, ObjectAnnotation
+from ..geometry.boxes import mask_box
 from ..model.catre import CATRE
 from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
 from ..refiner import FrameRefiner, FrameRefineResult, RefineOptions, Refiner, get_options
+from ..viz.draw import save_annotated
 
 __all__ = [
     "METHODS",
@@ -311,8 +315,6 @@ def _iteration_arrays(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``pred_RTs_iter (K, n, 4, 4)``, ``pred_scales_iter (K, n, 3)`` for the K poses of
     ``history`` (each ``(R (n,3,3), t (n,3), s (n,3))``), written exactly as ``pred_RTs`` would be."""
-    from ..data.results import result_to_dict
-
     n = len(result.pred)
     RTs, scales = np.zeros((len(history), n, 4, 4)), np.zeros((len(history), n, 3))
     for k, (R, t, s) in enumerate(history):
@@ -334,9 +336,6 @@ def _with_pose(obj: Any, R: np.ndarray, t: np.ndarray, s: np.ndarray) -> Any:
 def _output_result(inits: InitFrame, frame: Frame | None) -> tuple[Any, list[str]]:
     """The :class:`ImageResult` to write (the source's, or one built from the JSON init and the
     frame's gt) with every prediction given a score and a box; notes on what was filled in."""
-    from ..data.results import ImageResult
-    from ..data.types import ObjectAnnotation
-
     notes: list[str] = []
     if inits.result is not None:
         result = copy.copy(inits.result)
@@ -397,12 +396,6 @@ def refine_dataset(
     Raises:
         FileNotFoundError / ValueError: ``data`` or ``init`` missing or unreadable as a whole.
     """
-    from tqdm import tqdm
-
-    from ..data.nocs import list_frames, read_frame
-    from ..data.results import write_results_pkl
-    from ..viz.draw import save_annotated
-
     if vis < 0:
         raise ValueError(f"vis must be >= 0, got {vis}")
     if refiner.instance:

@@ -36,8 +36,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from tqdm import tqdm
 
+from ..data.inits import assign_gt, frame_key, prepare_output_dir, read_inits, results_name
+from ..data.io import atomic_write_text
+from ..data.nocs import list_frames, read_frame
+from ..data.results import ImageResult, result_to_dict, write_results_pkl
+from ..data.types import ObjectAnnotation
+from ..eval.tracking import pair_tracking_results
+from ..geometry.transforms import srt_from_pose
 from ..refiner import Refiner
+from ..track import CAPTRA_JITTER, Tracker, jitter_pose
+from ..viz.draw import save_annotated
 
 __all__ = ["TrackRunReport", "sequences", "track_sequences"]
 
@@ -50,8 +60,6 @@ def sequences(data: str | os.PathLike[str]) -> tuple[Path, dict[str, list[str]]]
     Raises:
         FileNotFoundError: ``data`` is not a directory or holds no frames.
     """
-    from ..data.nocs import list_frames
-
     d = Path(data)
     if not d.is_dir():
         raise FileNotFoundError(f"--data directory not found: {d}")
@@ -76,8 +84,6 @@ def _jitter_rng(seed: int, scene: str, inst: int, frame: int) -> np.random.Gener
 
 
 def _iter_arrays(ups: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-    from ..geometry.transforms import srt_from_pose
-
     n = len(ups)
     k = max((len(u.history) for u in ups), default=0) + 1
     RTs, scales = np.zeros((k, n, 4, 4)), np.zeros((k, n, 3))
@@ -166,17 +172,6 @@ def track_sequences(
         FileNotFoundError / ValueError: no frames, an unreadable init file, or an init file
         none of whose frames is in ``data``.
     """
-    from tqdm import tqdm
-
-    from ..data.inits import assign_gt, frame_key, prepare_output_dir, read_inits, results_name
-    from ..data.io import atomic_write_text
-    from ..data.nocs import read_frame
-    from ..data.results import ImageResult, result_to_dict, write_results_pkl
-    from ..data.types import ObjectAnnotation
-    from ..eval.tracking import pair_tracking_results
-    from ..track import CAPTRA_JITTER, Tracker, jitter_pose
-    from ..viz.draw import save_annotated
-
     if jitter not in ("captra", "none"):
         raise ValueError(f"jitter must be 'captra' or 'none', got {jitter!r}")
     if vis < 0:

@@ -296,7 +296,7 @@ class Refiner(FrameRefiner):
         B = len(R0)
         clouds = pool if pool is not None else (as_clouds(points, B, single) if opts.draws > 1 else [])
         draws = draw_clouds(obs, [np.asarray(c, np.float32) for c in clouds], opts.draws, self.seed)
-        hist = run_iterations(
+        hist, ran = run_iterations(
             self.iterate,
             draws,
             pri,
@@ -305,6 +305,7 @@ class Refiner(FrameRefiner):
             self.chunk_size,
             self.device,
             self._rot_until(cats, iters, first_iter),
+            opts.early_exit,
         )
         ks = range(iters) if opts.fit_gate else [iters - 1]  # without the gate only the last is scored
         # instance level: scored with the model's box itself (the network never changes it)
@@ -322,7 +323,7 @@ class Refiner(FrameRefiner):
         pick = (lambda x: x[0]) if single else (lambda x: x)
         history = [(pick(hist_R[k]), pick(hist_t[k]), pick(hist_s[k])) for k in range(iters)]
         R_out, t_out, s_out = history[-1]
-        return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit, self.options)
+        return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit, self.options, pick(ran))
 
     def _rot_until(self, cats: list[str] | None, iters: int, first_iter: int = 0) -> np.ndarray | None:
         """``(B,)`` int: how many of these ``iters`` iterations (after ``first_iter`` already run)

@@ -20,9 +20,10 @@ from ..data.observation import sample_points
 from ..geometry.rotations import mean_rotation_torch
 from ..model.catre import Pose
 
-__all__ = ["draw_clouds", "gate", "run_iterations"]
+__all__ = ["converged", "draw_clouds", "gate", "run_iterations"]
 
-#: ``iterate(obs (B, N_o, 3), prior (B, N_p, 3), pose, iters) -> [Pose] * iters``, tensors on the device
+#: ``iterate(obs (D * B, N_o, 3), prior (B, N_p, 3), pose, iters) -> [Pose] * iters``, tensors on the
+#: device (D point draws of each object, draw-major: :func:`catre.model.catre.focalize`)
 Iterate = Callable[[torch.Tensor, torch.Tensor, Pose, int], list[Pose]]
 
 
@@ -51,16 +52,21 @@ def run_iterations(
     chunk: int,
     device: torch.device,
     rot_until: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))`` float32.
+    early_exit: tuple[float, float] | None = None,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))`` float32, and
+    ``(B,)`` int the network iterations each object ran.
 
     ``obs (D, B, N_o, 3)``: D point draws of each object whose outputs are averaged; ``pri
     (B, N_p, 3)``; ``init``: ``(R (B, 3, 3), t (B, 3), s (B, 3))``; iteration ``k`` turns object
-    ``b`` only while ``k < rot_until[b]`` (None: always). Objects go through in chunks of
-    ``chunk // D`` (a chunk holds D draws of each of its objects); the means stay on the device.
+    ``b`` only while ``k < rot_until[b]`` (None: always); ``early_exit``: ``(degrees, fraction)``
+    below which an update stops its object (:func:`converged`), whose later iterations then
+    repeat its pose. Objects go through in chunks of ``chunk // D`` (a chunk holds D draws of
+    each of its objects); the means stay on the device.
     """
     D, B = obs.shape[:2]
     hist = tuple(np.empty((iters, B, *shape), np.float32) for shape in ((3, 3), (3,), (3,)))
+    ran = np.full(B, iters, np.int64)
 
     def tensor(x: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.float32, device=device)
@@ -69,51 +75,76 @@ def run_iterations(
     with torch.inference_mode():
         for lo in range(0, B, step):
             sl = slice(lo, min(lo + step, B))
-            if D == 1 and rot_until is None:  # every iteration in one call
+            if D == 1 and rot_until is None and early_exit is None:  # every iteration in one call
                 poses = iterate(
                     tensor(obs[0, sl]), tensor(pri[sl]), Pose(*(tensor(x[sl]) for x in init)), iters
                 )
             else:
-                poses = _averaged(
+                poses, ran_sl = _stepwise(
                     iterate,
-                    tensor,
-                    obs[:, sl],
-                    pri[sl],
-                    [x[sl] for x in init],
+                    tensor(obs[:, sl]),
+                    tensor(pri[sl]),
+                    Pose(*(tensor(np.asarray(x[sl], np.float32)) for x in init)),
                     iters,
-                    None if rot_until is None else rot_until[sl],
+                    None if rot_until is None else torch.as_tensor(rot_until[sl], device=device),
+                    early_exit,
                 )
+                ran[sl] = ran_sl.cpu().numpy()
             for k, pose in enumerate(poses):
                 for h, x in zip(hist, pose, strict=True):
                     h[k, sl] = x.float().cpu().numpy()
-    return hist
+    return hist, ran
 
 
-def _averaged(
+def converged(prev: Pose, new: Pose, early_exit: tuple[float, float]) -> torch.Tensor:
+    """``(B,)`` bool: the update ``prev -> new`` is below ``early_exit = (degrees, fraction)``: a
+    turn of less than ``degrees`` and a change of the centre and of the size each of less than
+    ``fraction`` of the box diagonal ``|prev.s|``."""
+    deg, frac = early_exit
+    cos = ((new.R * prev.R).sum(dim=(1, 2)) - 1) / 2  # tr(new^T prev) = cos of the turn
+    turn = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    diag = torch.linalg.vector_norm(prev.s, dim=1)
+    moved = torch.maximum(
+        torch.linalg.vector_norm(new.t - prev.t, dim=1), torch.linalg.vector_norm(new.s - prev.s, dim=1)
+    )
+    return (turn < deg) & (moved < frac * diag)
+
+
+def _stepwise(
     iterate: Iterate,
-    tensor: Callable[[np.ndarray], torch.Tensor],
-    obs: np.ndarray,
-    pri: np.ndarray,
-    init: list[np.ndarray],
+    obs: torch.Tensor,
+    pri: torch.Tensor,
+    cur: Pose,
     iters: int,
-    rot_until: np.ndarray | None,
-) -> list[Pose]:
-    """One chunk, one iteration at a time: the D draws' outputs averaged, held rotations kept."""
+    held_at: torch.Tensor | None,
+    early_exit: tuple[float, float] | None,
+) -> tuple[list[Pose], torch.Tensor]:
+    """One chunk, one iteration at a time: ``obs (D, n, N_o, 3)``; the D draws' outputs averaged,
+    held rotations kept, and only the objects still moving run the network."""
     D, n = obs.shape[:2]
-    o = tensor(obs.reshape(D * n, *obs.shape[2:]))  # draw-major: row j * n + i is draw j of object i
-    p = tensor(pri).repeat(D, 1, 1)
-    cur = Pose(*(tensor(np.asarray(x, np.float32)) for x in init))
-    held_at = None if rot_until is None else torch.as_tensor(rot_until, device=o.device)
+    active = torch.arange(n, device=obs.device)
+    ran = torch.zeros(n, dtype=torch.int64, device=obs.device)
     poses = []
     for k in range(iters):
-        out = iterate(o, p, Pose(*(x.repeat(D, *([1] * (x.ndim - 1))) for x in cur)), 1)[0]
-        Rk, tk, sk = (x.float().reshape(D, n, *x.shape[1:]) for x in out)
+        if len(active) == 0:
+            poses.append(cur)
+            continue
+        m = len(active)
+        o = obs[:, active].reshape(D * m, *obs.shape[2:])  # draw-major: row j * m + i is draw j of object i
+        now = Pose(*(x[active] for x in cur))
+        tiled = Pose(*(x.repeat(D, *([1] * (x.ndim - 1))) for x in now))
+        out = iterate(o, pri[active], tiled, 1)[0]  # the prior is encoded once for the D draws
+        Rk, tk, sk = (x.float().reshape(D, m, *x.shape[1:]) for x in out)
         R_new = mean_rotation_torch(Rk) if D > 1 else Rk[0]
         if held_at is not None:  # a held rotation stays as it is
-            R_new = torch.where((k >= held_at)[:, None, None], cur.R, R_new)
-        cur = Pose(R_new, tk.mean(dim=0), sk.mean(dim=0))
+            R_new = torch.where((k >= held_at[active])[:, None, None], now.R, R_new)
+        new = Pose(R_new, tk.mean(dim=0), sk.mean(dim=0))
+        ran[active] += 1
+        cur = Pose(*(x.index_put((active,), y) for x, y in zip(cur, new, strict=True)))
         poses.append(cur)
-    return poses
+        if early_exit is not None:
+            active = active[~converged(now, new, early_exit)]
+    return poses, ran
 
 
 def gate(

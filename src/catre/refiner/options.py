@@ -46,6 +46,20 @@ def _check_rot_iters(value: Any) -> Mapping[str, int] | None:
     )
 
 
+def _check_early_exit(value: Any) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        raise ValueError(f"early_exit must be (degrees, fraction) or None, got {value!r}")
+    try:
+        deg, frac = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"early_exit must be (degrees, fraction) or None, got {value!r}") from None
+    if not (0 <= deg < 180 and 0 <= frac < 1):
+        raise ValueError(f"early_exit: degrees must be in [0, 180) and fraction in [0, 1), got {value!r}")
+    return deg, frac
+
+
 @dataclass(frozen=True)
 class RefineOptions:
     """The refinement's switches (frozen; derive variants with :meth:`replace`).
@@ -70,6 +84,10 @@ class RefineOptions:
         chunk_size: objects per forward pass (None: about 4096 points per chunk).
         seed: seed of the point sampling, so a call is reproducible.
         compile: compile the network with ``torch.compile`` (meant for GPUs).
+        early_exit: ``(degrees, fraction)``: an object stops iterating once an iteration turned it
+            by less than ``degrees`` and moved its centre and changed its size each by less than
+            ``fraction`` of its box diagonal (its later iterations repeat that pose); None: every
+            object runs every iteration (the paper's).
     """
 
     iters: int | None = None
@@ -83,6 +101,7 @@ class RefineOptions:
     chunk_size: int | None = None
     seed: int = 0
     compile: bool = False
+    early_exit: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("fit_gate", "gate_init", "recrop", "remove_plane", "compile"):
@@ -97,13 +116,16 @@ class RefineOptions:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         object.__setattr__(self, "rot_iters", _check_rot_iters(self.rot_iters))
+        object.__setattr__(self, "early_exit", _check_early_exit(self.early_exit))
         # the incompatible pairs, each refused here and nowhere else
         if self.gate_init and not self.fit_gate:
             raise ValueError("gate_init: the init competes in the fit gate; it needs fit_gate=True")
-        if self.recrop and self.fit_gate:
+        if self.recrop and (self.fit_gate or self.early_exit is not None):
+            clash = [n for n, on in (("fit_gate", self.fit_gate), ("early_exit", self.early_exit)) if on]
             raise ValueError(
-                "recrop with fit_gate: the fit gate compares iterations on one observed cloud, and "
-                "recrop gives each iteration another; set fit_gate=False with recrop=True"
+                f"recrop with {' and '.join(clash)}: recrop gives each iteration another observed cloud "
+                "(one call per iteration), so the fit gate cannot compare iterations and there is no run "
+                "of iterations to stop early; set fit_gate=False and early_exit=None with recrop=True"
             )
 
     def replace(self, **changes: Any) -> RefineOptions:
@@ -119,6 +141,7 @@ class RefineOptions:
         """Plain values (JSON- and pickle-safe), as results files record them."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         out["rot_iters"] = None if self.rot_iters is None else dict(self.rot_iters)
+        out["early_exit"] = None if self.early_exit is None else list(self.early_exit)
         return out
 
     def __reduce__(self) -> tuple[Any, ...]:  # the read-only rot_iters mapping does not pickle
@@ -130,16 +153,20 @@ def _from_dict(values: dict[str, Any]) -> RefineOptions:
 
 
 #: The named presets. ``paper``: the reference behaviour (last iteration, one draw, every
-#: rotation), to reproduce the paper's figures. ``refine``: dataset refinement, accuracy first
-#: (fit gate, point draws, the weights' rotation hold; docs/experiments/point_draws.md).
-#: ``fast``: one draw with the fit gate (``catre demo``, single calls). ``track``: the tracker's,
-#: whose init is the previous estimate and competes in the gate (docs/experiments/tracking.md).
+#: rotation, fp32), to reproduce the paper's figures. ``refine``: dataset refinement, accuracy
+#: first (fit gate, 4 point draws, the weights' rotation hold; docs/experiments/point_draws.md).
+#: ``fast``: one draw with the fit gate and the early exit (``catre demo``, single calls;
+#: docs/experiments/early_exit.md). ``track``: the tracker's, one iteration per frame (as the
+#: paper tracks), whose init is the previous estimate and competes in the gate
+#: (docs/experiments/tracking.md). Every preset but ``paper`` runs bf16
+#: where the device computes it natively (``precision="auto"``).
+EARLY_EXIT: tuple[float, float] = (3.0, 0.03)
 PRESETS: Mapping[str, RefineOptions] = MappingProxyType(
     {
         "paper": RefineOptions(fit_gate=False),
-        "refine": RefineOptions(draws=8, rot_iters=None),
-        "fast": RefineOptions(),
-        "track": RefineOptions(gate_init=True),
+        "refine": RefineOptions(draws=4, rot_iters=None, precision="auto"),
+        "fast": RefineOptions(early_exit=EARLY_EXIT, precision="auto"),
+        "track": RefineOptions(iters=1, gate_init=True, precision="auto"),
     }
 )
 

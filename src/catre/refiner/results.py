@@ -21,7 +21,9 @@ class RefineResult:
     ``history``: one ``(R, t, s)`` per iteration, the last equal to ``(R, t, s)``, and ``fit``:
     ``(B,)`` (or a float) the share of observed points near the refined, posed prior
     (:func:`catre.geometry.fit.fit_score`): high when the refinement explains the observation;
-    ``options``: the :class:`~catre.refiner.options.RefineOptions` used (None for the baselines).
+    ``options``: the :class:`~catre.refiner.options.RefineOptions` used (None for the baselines);
+    ``iters_run``: ``(B,)`` int (or an int) the network iterations each object ran, fewer than
+    ``len(history)`` where ``early_exit`` stopped it (None for the baselines).
     """
 
     R: np.ndarray
@@ -30,6 +32,7 @@ class RefineResult:
     history: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     fit: np.ndarray | float = float("nan")
     options: RefineOptions | None = None
+    iters_run: np.ndarray | int | None = None
 
     def __len__(self) -> int:
         return 1 if self.R.ndim == 2 else len(self.R)

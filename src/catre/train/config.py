@@ -113,7 +113,7 @@ class OptimSection:
     )
     #: False: every object is scored by the non-symmetric loss, so the rotation about a symmetry
     #: axis is asked for too; a network that cannot see it learns to leave it as it is (the
-    #: unseen-category study, MODEL_CARD.md "Instance level")
+    #: unseen-category study, docs/experiments/instance_level.md)
     symmetric_loss: bool = True
 
 

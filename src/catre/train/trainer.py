@@ -28,16 +28,23 @@ import torch
 import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
 
 from ..checks import check_device
+from ..data.camera import NAMED_INTRINSICS
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
 from ..data.nocs import read_instance_models
+from ..data.shapes import load_point_models, point_model_to_shape
+from ..data.synth import SynthConfig, generate_dataset
+from ..eval.nocs import iou_3d_nocs
+from ..eval.pose import pose_accuracy, rotation_error_deg, translation_error_cm
 from ..model.catre import CATRE, Pose
 from ..model.checkpoint import (
     TRAIN_STATE_FORMAT,
     atomic_save,
     load_checkpoint,
     read_torch_file,
+    save_checkpoint,
     transfer_weights,
 )
 from ..model.config import get_config
@@ -133,10 +140,6 @@ def prepare_split(split: SplitSection, name: str, d: Dist) -> Path:
 
 
 def _generate(split: SplitSection, root: Path) -> None:
-    from ..data.camera import NAMED_INTRINSICS
-    from ..data.shapes import load_point_models, point_model_to_shape
-    from ..data.synth import SynthConfig, generate_dataset
-
     s = split.synth
     assert s is not None
     models: list = []
@@ -206,8 +209,6 @@ def validate(net: CATRE, loader: DataLoader, iters: int, device: torch.device, b
     ``iou75`` (percent, the corrected NOCS 3D IoU), and ``n_objects``.
     """
     # The metrics are catre.eval's, so validation and `catre eval` define them once.
-    from ..eval.nocs import iou_3d_nocs
-    from ..eval.pose import pose_accuracy, rotation_error_deg, translation_error_cm
 
     net.eval()
     rows: list[list[np.ndarray]] = [[] for _ in range(iters + 1)]
@@ -365,8 +366,6 @@ class Trainer:
         writer = self._writer() if d.main else None
         bar = None
         if d.main:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=total, initial=step, desc="catre train", unit="step", dynamic_ncols=True)
         t_start = time.monotonic()
         last_ckpt_time = t_start
@@ -437,8 +436,6 @@ class Trainer:
         final = step >= total
         ck = self.out / LAST if d.main else None
         if d.main and final:
-            from ..model.checkpoint import save_checkpoint
-
             save_checkpoint(self.out / FINAL, net, extra={"step": step, "train_config": cfg.to_dict()})
             ck = self.out / FINAL
         self._check_replicas(net)
@@ -464,7 +461,6 @@ class Trainer:
             return
         for k, v in metrics.items():
             writer.add_scalar(f"train/{k}", v, step)
-        from ..eval.pose import rotation_error_deg
 
         sym = batch["symmetric"].bool().cpu().numpy()
         R_gt = batch["R"].float().cpu().numpy()
