@@ -12,6 +12,7 @@ from PIL import Image
 from pycocotools import mask as mask_utils
 from scipy.spatial.transform import Rotation
 
+from _reader_helpers import default_objects, make_bop, make_nocs_frame, seeded_rotation
 from catre.data.bop import (
     load_bop_mesh,
     load_bop_model,
@@ -38,92 +39,6 @@ from catre.data.types import ObjectAnnotation, ReadReport
 
 # ----------------------------------------------------------------------------- NOCS fixture
 H, W = 480, 640
-
-
-def _rot(seed: int) -> np.ndarray:
-    return Rotation.random(random_state=seed).as_matrix()
-
-
-def default_objects() -> list[dict]:
-    """Two objects with known poses: a mug (handle hidden) and a bottle."""
-    return [
-        dict(
-            inst_id=1,
-            class_id=6,
-            model="mug_brown_starbucks_norm",
-            R=_rot(1),
-            t=np.array([-0.08, 0.02, 0.7]),
-            scale=0.15,
-            size=np.array([0.8, 0.55, 0.6]),
-            handle=0,
-        ),
-        dict(
-            inst_id=3,
-            class_id=1,
-            model="bottle_red_stanford_norm",
-            R=_rot(2),
-            t=np.array([0.1, -0.03, 0.8]),
-            scale=0.25,
-            size=np.array([0.3, 0.9, 0.3]),
-            handle=1,
-        ),
-    ]
-
-
-def _rect(o: dict, K: Intrinsics) -> tuple[int, int, int, int]:
-    """Image rectangle (y1, x1, y2, x2) around the projection of the object's centre."""
-    u, v = K.project(o["t"])
-    half = K.fx * 0.35 * float(np.min(o["size"] * o["scale"])) / o["t"][2]
-    return int(v - half), int(u - half), int(v + half) + 1, int(u + half) + 1
-
-
-def make_nocs_frame(
-    root: Path,
-    frame_id: str = "scene_1/0000",
-    objects: list[dict] | None = None,
-    K: Intrinsics = REAL275,
-    meta_extra: tuple[str, ...] = (),
-    label_overrides: dict | None = None,
-    mask_rgb: bool = False,
-    empty_mask_ids: tuple[int, ...] = (),
-    zero_depth_ids: tuple[int, ...] = (),
-) -> list[dict]:
-    """Write one REAL275-format frame (uint16 mm depth, 255-background mask, meta, SPD label)."""
-    objects = default_objects() if objects is None else objects
-    base = root / frame_id
-    base.parent.mkdir(parents=True, exist_ok=True)
-    depth = np.full((K.height, K.width), 1500, np.uint16)
-    mask = np.full((K.height, K.width), 255, np.uint8)
-    for o in objects:
-        y1, x1, y2, x2 = _rect(o, K)
-        o["bbox"] = (y1, x1, y2, x2)
-        if o["inst_id"] not in zero_depth_ids:
-            depth[y1:y2, x1:x2] = round(o["t"][2] * 1000)
-        else:
-            depth[y1:y2, x1:x2] = 0
-        if o["inst_id"] not in empty_mask_ids:
-            mask[y1:y2, x1:x2] = o["inst_id"]
-    Image.fromarray(depth).save(f"{base}_depth.png")
-    m = np.stack([mask, np.zeros_like(mask), np.full_like(mask, 7)], -1) if mask_rgb else mask
-    Image.fromarray(m).save(f"{base}_mask.png")
-    Image.fromarray(np.zeros((K.height, K.width, 3), np.uint8)).save(f"{base}_color.png")
-    lines = [f"{o['inst_id']} {o['class_id']} {o['model']}" for o in objects] + list(meta_extra)
-    Path(f"{base}_meta.txt").write_text("\n".join(lines) + "\n")
-    label = {
-        "class_ids": np.array([o["class_id"] for o in objects], np.int64),
-        "bboxes": np.array([o["bbox"] for o in objects], np.int32).reshape(-1, 4),
-        "instance_ids": [o["inst_id"] for o in objects],
-        "translations": np.array([o["t"] for o in objects], np.float32).reshape(-1, 3),
-        "rotations": np.array([o["R"] for o in objects], np.float32).reshape(-1, 3, 3),
-        "scales": np.array([o["scale"] for o in objects], np.float32),
-        "size": np.array([o["size"] for o in objects], np.float32).reshape(-1, 3),
-        "model_list": [o["model"] for o in objects],
-        "handle_visibility": np.array([o["handle"] for o in objects], np.int64),
-    }
-    label.update(label_overrides or {})
-    with open(f"{base}_label.pkl", "wb") as f:
-        pickle.dump(label, f)
-    return objects
 
 
 @pytest.fixture
@@ -370,7 +285,7 @@ def test_results_pkl_read_sizes_and_round_trip(tmp_path: Path) -> None:
 
 def test_results_write_modified_and_fresh(tmp_path: Path) -> None:
     r = read_results_pkl(_write(tmp_path / "results_x.pkl", _spd_like_result()))
-    new_R = _rot(7)
+    new_R = seeded_rotation(7)
     r.pred[0].R = new_R
     r.pred[0].size = np.array([0.1, 0.2, 0.05])
     out = pickle.loads(write_results_pkl(tmp_path / "o.pkl", r, extra={"refined": True}).read_bytes())
@@ -453,7 +368,7 @@ def _init_objects() -> list[ObjectAnnotation]:
                 inst_id=i,
                 category=["mug", "bowl", "laptop"][i],
                 class_id=[6, 2, 5][i],
-                R=_rot(10 + i),
+                R=seeded_rotation(10 + i),
                 t=rng.normal(size=3),
                 size=rng.uniform(0.05, 0.3, 3),
                 handle_visible=i != 0,
@@ -506,7 +421,7 @@ def test_rle_decoding_matches_pycocotools() -> None:
 def test_init_json_validation(tmp_path: Path) -> None:
     good = {
         "obj_id": 6,
-        "pose_est": np.concatenate([_rot(0), [[0.0], [0.0], [0.5]]], 1).tolist(),
+        "pose_est": np.concatenate([seeded_rotation(0), [[0.0], [0.0], [0.5]]], 1).tolist(),
         "scale_est": [0.1, 0.1, 0.1],
         "bbox_est": [1, 2, 3, 4],
         "score": 0.9,
@@ -532,55 +447,6 @@ def test_init_json_validation(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- BOP
-def make_bop(tmp_path: Path) -> tuple[Path, Path, dict]:
-    import trimesh
-
-    root = tmp_path / "lm"
-    models = root / "models"
-    models.mkdir(parents=True)
-    box = trimesh.creation.box(extents=(40.0, 60.0, 20.0))
-    box.apply_translation((5.0, -3.0, 2.0))  # model origin is not the box centre
-    box.export(models / "obj_000001.ply")
-    info = {
-        "1": {
-            "diameter": 74.83,
-            "min_x": -15.0,
-            "min_y": -33.0,
-            "min_z": -8.0,
-            "size_x": 40.0,
-            "size_y": 60.0,
-            "size_z": 20.0,
-            "symmetries_continuous": [{"axis": [0, 0, 2], "offset": [0, 0, 10]}],
-        },
-        "2": {"diameter": 10.0, "min_x": -1, "min_y": -1, "min_z": -1, "size_x": 2, "size_y": 2, "size_z": 2},
-    }
-    (models / "models_info.json").write_text(json.dumps(info))
-    sd = root / "test" / "000002"
-    (sd / "depth").mkdir(parents=True)
-    (sd / "mask_visib").mkdir()
-    R = _rot(4)
-    t_mm = np.array([20.0, -10.0, 600.0])
-    K = [500.0, 0, 80, 0, 500, 60, 0, 0, 1]
-    depth_scale = 0.1
-    (sd / "scene_camera.json").write_text(json.dumps({"0": {"cam_K": K, "depth_scale": depth_scale}}))
-    gt = [
-        {"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t_mm.tolist(), "obj_id": 1},
-        {"cam_R_m2c": np.eye(3).reshape(-1).tolist(), "cam_t_m2c": [0, 0, 500], "obj_id": 2},
-    ]
-    (sd / "scene_gt.json").write_text(json.dumps({"0": gt}))
-    gt_info = [
-        {"bbox_visib": [60, 40, 30, 20], "visib_fract": 0.9},
-        {"bbox_visib": [-1, -1, -1, -1], "visib_fract": 0.0},
-    ]
-    (sd / "scene_gt_info.json").write_text(json.dumps({"0": gt_info}))
-    depth = np.zeros((120, 160), np.uint16)
-    depth[40:60, 60:90] = round(600 / depth_scale)
-    Image.fromarray(depth).save(sd / "depth" / "000000.png")
-    m = np.zeros((120, 160), np.uint8)
-    m[40:60, 60:90] = 255
-    Image.fromarray(m).save(sd / "mask_visib" / "000000_000000.png")
-    Image.fromarray(np.zeros_like(m)).save(sd / "mask_visib" / "000000_000001.png")  # fully occluded
-    return sd, models, {"R": R, "t_mm": t_mm}
 
 
 def test_bop_prior_source_mesh_or_points(tmp_path: Path) -> None:
