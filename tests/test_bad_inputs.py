@@ -267,6 +267,30 @@ API_CASES: dict[str, Case] = {
     # categories and the tracker
     "category_id_unknown": Case(lambda r, f: category_id("chair"), ValueError, r"'chair'"),
     "tracker_max_step": Case(lambda r, f: Tracker(r, max_step=-1.0), ValueError, r"^max_step"),
+    # round two: real numbers only (no silent cast of complex, bool, object or string arrays)
+    "points_complex": Case(lambda r, f: _refine(r, points=P.astype(complex)), ValueError, r"^points.*real"),
+    "points_bool": Case(lambda r, f: _refine(r, points=P > 0), ValueError, r"^points.*real"),
+    "points_object_dtype": Case(
+        lambda r, f: _refine(r, points=P.astype(object)), ValueError, r"^points.*object"
+    ),
+    "points_strings": Case(lambda r, f: _refine(r, points=P.astype(str)), ValueError, r"^points.*real"),
+    "points_ragged_rows": Case(
+        lambda r, f: _refine(r, points=[[0.0, 0.0, 0.6], [1.0, 2.0]]), ValueError, r"^points"
+    ),
+    "points_complex_tensor": Case(
+        lambda r, f: _refine(r, points=torch.tensor(P).to(torch.complex64)), ValueError, r"^points.*real"
+    ),
+    "R_bool": Case(lambda r, f: _refine(r, R=np.eye(3, dtype=bool)), ValueError, r"^R.*real"),
+    "t_complex": Case(lambda r, f: _refine(r, t=T0.astype(complex)), ValueError, r"^t.*real"),
+    "s_bool_tensor": Case(
+        lambda r, f: _refine(r, s=torch.ones(3, dtype=torch.bool)), ValueError, r"^s.*real"
+    ),
+    "prior_complex": Case(
+        lambda r, f: _refine(r, prior=np.zeros((64, 3), complex)), ValueError, r"^prior.*real"
+    ),
+    "iters_nan": Case(lambda r, f: _refine(r, iters=float("nan")), ValueError, r"^iters"),
+    "iters_inf": Case(lambda r, f: _refine(r, iters=float("inf")), ValueError, r"^iters"),
+    "iters_list": Case(lambda r, f: _refine(r, iters=[4]), ValueError, r"^iters"),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"

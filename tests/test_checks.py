@@ -21,8 +21,14 @@ def test_as_finite_array():
     a = as_finite_array(torch.ones(2, 3, dtype=torch.float32), "x")
     assert a.dtype == np.float64 and a.shape == (2, 3)
     assert as_finite_array([[1, 2, 3]], "x").dtype == np.float64
-    with pytest.raises(ValueError, match="x must be a numeric array"):
+    with pytest.raises(ValueError, match=r"x must hold real numbers .* got dtype <U1"):
         as_finite_array(["a", "b"], "x")
+    with pytest.raises(ValueError, match="x must be a numeric array"):
+        as_finite_array([[1.0, 2.0], [3.0]], "x")  # ragged
+    for bad in (np.ones(3, bool), np.ones(3, complex), np.ones(3, object), torch.ones(3, dtype=torch.bool)):
+        with pytest.raises(ValueError, match="x must hold real numbers"):
+            as_finite_array(bad, "x")
+    assert as_finite_array(torch.ones(3, dtype=torch.bfloat16), "x").dtype == np.float64  # numpy has no bf16
     with pytest.raises(ValueError, match="x contains NaN or inf"):
         as_finite_array([1.0, np.inf], "x")
 

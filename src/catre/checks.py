@@ -37,12 +37,20 @@ MAX_DISTANCE = 20.0
 
 
 def _as_float64(x: Any, name: str) -> np.ndarray:
+    # Only real numbers: bools, complex numbers (whose imaginary part a cast would drop), strings,
+    # objects and structured records are refused rather than converted.
     if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
+        if x.is_complex() or x.dtype == torch.bool:
+            raise ValueError(f"{name} must hold real numbers, got a {x.dtype} tensor")
+        x = x.detach().cpu()
+        x = (x.float() if x.is_floating_point() else x).numpy()  # numpy has no bf16
     try:
-        return np.asarray(x, dtype=np.float64)
+        a = np.asarray(x)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}: {exc}") from exc
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must hold real numbers (int or float), got dtype {a.dtype}")
+    return a.astype(np.float64, copy=False)
 
 
 def as_finite_array(x: Any, name: str) -> np.ndarray:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -138,7 +139,8 @@ class FrameRefiner(abc.ABC):
         """``iters`` checked (a whole number >= 1), or the refiner's default when None."""
         if iters is None:
             return self.iters
-        if isinstance(iters, bool) or int(iters) != iters:
+        real = isinstance(iters, (int, float, np.integer, np.floating)) and not isinstance(iters, bool)
+        if not real or not math.isfinite(iters) or int(iters) != iters:
             raise ValueError(f"iters must be a whole number, got {iters!r}")
         if int(iters) < 1:
             raise ValueError(f"iters must be >= 1, got {iters}")

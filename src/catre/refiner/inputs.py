@@ -47,8 +47,13 @@ def as_clouds(points: Any, B: int, single: bool) -> list[np.ndarray]:
     """The given points as B checked ``(N_i, 3)`` clouds (finite, enough points, metres)."""
     if isinstance(points, (list, tuple)) and len(points) and not np.isscalar(points[0]):
         clouds = [as_finite_array(p, f"points[{i}]") for i, p in enumerate(points)]
-        if single and len(clouds) != 1:
-            clouds = [np.asarray(np.stack(clouds))]  # a nested list that is one (N, 3) cloud
+        if single and len(clouds) != 1:  # a nested list that is one (N, 3) cloud
+            if len({c.shape for c in clouds}) != 1:
+                raise ValueError(
+                    "points: a nested list must be one (N, 3) cloud or a list of (N_i, 3) clouds; its "
+                    f"rows have shapes {sorted({c.shape for c in clouds})}"
+                )
+            clouds = [np.stack(clouds)]
     else:
         arr = as_finite_array(points, "points")
         if arr.ndim == 2:
@@ -92,11 +97,12 @@ def prepare_prior(prior: Any, B: int, n_prior: int | None, seed: int) -> np.ndar
     """The priors of B objects as ``(B, M, 3)`` float32, checked (finite, normalised to a box of
     side 1, not degenerate): ``prior`` as ``(M, 3)`` / ``(B, M, 3)`` points, a category name or B
     names (bundled priors); resampled to ``n_prior`` points (seeded) unless None."""
-    if isinstance(prior, torch.Tensor):
-        prior = prior.detach().cpu().numpy()
-    if isinstance(prior, (list, tuple)) and len(prior) != B and all(isinstance(p, str) for p in prior):
+    names = isinstance(prior, (list, tuple)) and len(prior) > 0 and all(isinstance(p, str) for p in prior)
+    if names and len(prior) != B:
         raise ValueError(f"prior lists {len(prior)} categories but there are {B} objects")
-    if n_prior is None and not isinstance(prior, (str, list, tuple)):
+    if not isinstance(prior, str) and not names:
+        prior = as_finite_array(prior, "prior")  # real numbers only (any tensor dtype, no complex)
+    if n_prior is None and isinstance(prior, np.ndarray):
         pri = as_finite_array(prior, "prior")
         pri = pri[None] if pri.ndim == 2 else pri
         if pri.ndim != 3 or pri.shape[-1] != 3:
