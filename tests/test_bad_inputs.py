@@ -291,6 +291,12 @@ API_CASES: dict[str, Case] = {
     "iters_nan": Case(lambda r, f: _refine(r, iters=float("nan")), ValueError, r"^iters"),
     "iters_inf": Case(lambda r, f: _refine(r, iters=float("inf")), ValueError, r"^iters"),
     "iters_list": Case(lambda r, f: _refine(r, iters=[4]), ValueError, r"^iters"),
+    "tracker_frame_fraction": Case(
+        lambda r, f: Tracker(r).step(1.7, DEPTH, K0, {1: LABELS == 1}, {1: "mug"}), ValueError, r"^frame"
+    ),
+    "tracker_frame_string": Case(
+        lambda r, f: Tracker(r).step("3", DEPTH, K0, {1: LABELS == 1}, {1: "mug"}), ValueError, r"^frame"
+    ),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"

@@ -247,6 +247,8 @@ class Tracker:
         Returns:
             ``{key: TrackUpdate}`` for every key of ``masks``.
         """
+        if isinstance(frame, bool) or not isinstance(frame, (int, np.integer)):
+            raise ValueError(f"frame must be a whole-number frame index, got {frame!r}")
         frame = int(frame)
         out: dict[Hashable, TrackUpdate] = {}
         keys: list[Hashable] = []
