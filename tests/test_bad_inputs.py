@@ -297,6 +297,12 @@ API_CASES: dict[str, Case] = {
     "tracker_frame_string": Case(
         lambda r, f: Tracker(r).step("3", DEPTH, K0, {1: LABELS == 1}, {1: "mug"}), ValueError, r"^frame"
     ),
+    "frame_depth_uint8": Case(
+        lambda r, f: _frame(r, depth=np.full((H, W), 200, np.uint8)), ValueError, r"^depth is uint8"
+    ),
+    "frame_depth_int8": Case(
+        lambda r, f: _frame(r, depth=np.full((H, W), 60, np.int8)), ValueError, r"^depth"
+    ),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"

@@ -103,7 +103,7 @@ def depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
 
     Integer depth is divided by ``depth_scale`` (units per metre, e.g. 1000 for mm); float depth
     is already metres and kept. ValueError naming ``depth`` / ``depth_scale`` for a wrong shape or
-    dtype, negative values, NaN/inf or a non-positive scale.
+    dtype (8-bit integers included), negative values, NaN/inf or a non-positive scale.
     """
     d = np.asarray(depth)
     if d.ndim != 2:
@@ -111,6 +111,11 @@ def depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
     if d.dtype == np.bool_ or not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
         raise ValueError(f"depth must be an integer (e.g. uint16 mm) or float (metres) array, got {d.dtype}")
     if np.issubdtype(d.dtype, np.integer):
+        if d.dtype.itemsize < 2:  # 8 bits hold at most 255 mm: an image, not a depth map
+            raise ValueError(
+                f"depth is {d.dtype}: 8-bit values cannot hold a depth map (uint16 in depth_scale units, "
+                "e.g. mm, or float metres); was a colour or mask image given as depth?"
+            )
         if not (np.isfinite(depth_scale) and depth_scale > 0):
             raise ValueError(f"depth_scale must be a positive finite number, got {depth_scale}")
         if d.size and d.min() < 0:
