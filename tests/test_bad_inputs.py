@@ -303,6 +303,13 @@ API_CASES: dict[str, Case] = {
     "frame_depth_int8": Case(
         lambda r, f: _frame(r, depth=np.full((H, W), 60, np.int8)), ValueError, r"^depth"
     ),
+    "frame_instance_ids_strings": Case(
+        lambda r, f: _frame(r, instance_ids=["1"]), ValueError, r"^instance_ids"
+    ),
+    "frame_instance_ids_fraction": Case(
+        lambda r, f: _frame(r, instance_ids=[1.5]), ValueError, r"^instance_ids"
+    ),
+    "frame_categories_a_string": Case(lambda r, f: _frame(r, categories="mug"), ValueError, r"^categories"),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"

@@ -158,6 +158,8 @@ class FrameRefiner(abc.ABC):
         (a result goes back to the model origin with ``t - R centre``)."""
         single = np.ndim(R) == 2
         models = check_model_points(model_points, 1 if single else np.shape(R)[0])
+        if not single and len(models) != np.shape(R)[0]:
+            raise ValueError(f"prior holds {len(models)} model(s) but R holds {np.shape(R)[0]} pose(s)")
         centre, size = model_box(models)
         R0, t0, _, _ = check_pose(R, t, size[0] if single else size)
         if len(models) != len(R0):
@@ -217,6 +219,10 @@ class FrameRefiner(abc.ABC):
                 does not raise, it is reported in ``ok`` / ``errors``.
         """
         iters = self.resolve_iters(iters)
+        if isinstance(categories, str):
+            raise ValueError(
+                f"categories must list one category name per object, got the string {categories!r}"
+            )
         cats = list(categories)
         B = len(cats)
         if B == 0:  # a frame without objects: nothing to observe, nothing to refine
@@ -339,9 +345,16 @@ class FrameRefiner(abc.ABC):
     def _check_frame_args(B: int, masks: Any, instance_ids: Any, object_seeds: Any, min_points: int) -> None:
         if object_seeds is not None and len(object_seeds) != B:
             raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
-        if instance_ids is not None and np.shape(instance_ids) != (B,):
-            got = np.shape(instance_ids)
-            raise ValueError(f"instance_ids must hold one id per object ({B}), got shape {got}")
+        if instance_ids is not None:
+            if np.shape(instance_ids) != (B,):
+                got = np.shape(instance_ids)
+                raise ValueError(f"instance_ids must hold one id per object ({B}), got shape {got}")
+            ids = np.asarray(instance_ids)
+            whole = ids.dtype.kind in "iu" or (ids.dtype.kind == "f" and bool(np.all(ids == np.round(ids))))
+            if not whole:  # a string or fractional id matches no pixel of the instance image
+                raise ValueError(
+                    f"instance_ids must be whole numbers (the instance image's values), got {ids.tolist()}"
+                )
         m_shape = np.shape(masks)
         if len(m_shape) == 3 and m_shape[0] != B:
             raise ValueError(f"masks holds {m_shape[0]} masks for {B} objects")
