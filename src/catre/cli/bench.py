@@ -11,7 +11,14 @@ from .common import add_model_args, load_model
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmark refinement and training speed")
+    p = sub.add_parser(
+        "bench",
+        help="benchmark refinement and training speed",
+        description="Time the network iterations of the plain reference layout and of catre's fp32 / bf16 "
+        "paths per batch size, against the matrix-product peak measured in the same run, and one training "
+        "step; writes bench.json. End-to-end figures (catre refine against ICP, catre track): "
+        "scripts/bench_pipeline.py.",
+    )
     add_model_args(p)
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32], help="batch sizes (default: 1 8 32)")
     p.add_argument("--paths", nargs="+", default=["reference", "fp32", "bf16"],

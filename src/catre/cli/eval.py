@@ -35,7 +35,13 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate predictions with a standard protocol")
     protocols = p.add_subparsers(dest="protocol", metavar="PROTOCOL")
-    n = protocols.add_parser("nocs", help="category-level NOCS protocol (REAL275 / CAMERA25 mAP)")
+    n = protocols.add_parser(
+        "nocs",
+        help="category-level NOCS protocol (REAL275 / CAMERA25 mAP)",
+        description="The NOCS protocol on results_*.pkl files: average precision of 3D IoU and of rotation / "
+        "translation thresholds (5°2cm, 10°5cm, ...) per class and their mean, with the corrected 3D IoU of "
+        "CATRE's evaluator (--variant spd: SPD's).",
+    )
     n.add_argument("results", help="directory of results_*.pkl files, or one pickle (dict or list)")
     n.add_argument("--json", metavar="OUT", help="write the summary (percent) as JSON")
     n.add_argument("--per-class", action="store_true", help="add one row per category to the table")

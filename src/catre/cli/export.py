@@ -8,7 +8,12 @@ from .common import add_model_args, load_model
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="export one refinement iteration (torch.export .pt2 or ONNX)")
+    p = sub.add_parser(
+        "export",
+        help="export one refinement iteration (torch.export .pt2 or ONNX)",
+        description="Export one refinement iteration of a model (focalized clouds and the current pose "
+        "in, the next pose out) with a dynamic batch dimension, as a torch.export program (.pt2) or ONNX.",
+    )
     p.add_argument("--out", required=True, help="output file (.pt2 or .onnx)")
     p.add_argument("--format", choices=("pt2", "onnx"), default=None, help="default: from the suffix")
     add_model_args(p)

@@ -518,7 +518,9 @@ def perturb_dataset(
         )
     if (stale or (fmt == "json" and out_p.exists())) and not overwrite:
         what = f"{len(stale)} results_*.pkl files" if stale else "the file"
-        raise ValueError(f"out {out_p} already holds {what}; pass overwrite (--overwrite) to replace")
+        raise ValueError(
+            f"out {out_p} already holds {what}; pass overwrite=True (catre perturb --overwrite) to replace it"
+        )
     for f in stale:
         f.unlink()
     frame_ids = nocs.list_frames(data, split_file)
@@ -574,7 +576,9 @@ def perturb_bop(
         raise ValueError(f"unknown BOP profile {profile!r}; known: {', '.join(sorted(BOP_PROFILES))}")
     m = _check_multiplier(multiplier)
     if Path(out).exists() and not overwrite:
-        raise ValueError(f"out {out} already exists; pass overwrite (--overwrite) to replace it")
+        raise ValueError(
+            f"out {out} already exists; pass overwrite=True (catre perturb --overwrite) to replace it"
+        )
     base = BOP_PROFILES[profile]
     rot, trans = (m * base.rot_deg[0], m * base.rot_deg[1]), (m * base.trans_cm[0], m * base.trans_cm[1])
     prof = replace(base, rot_deg=rot, trans_cm=trans)
