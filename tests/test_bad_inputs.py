@@ -616,6 +616,16 @@ CLI_CASES: dict[str, tuple[Callable[[dict[str, str]], list[str]], int, str]] = {
         1,
         r"'optim.lr' must be a number, got 'abc'",
     ),
+    "train_override_bad_yaml": (
+        lambda f: ["train", "synth_cpu", "optim.lr=[1, 2", "--out", f["root"] + "/tr4"],
+        1,
+        r"override 'optim.lr=\[1, 2': the value is not valid YAML",
+    ),
+    "train_override_yaml_tag": (
+        lambda f: ["train", "synth_cpu", "optim.lr=!!python/object:os.system x", "--out", f["root"] + "/tr5"],
+        1,
+        r"override 'optim.lr=.*not valid YAML",
+    ),
     "demo_category_unknown": (lambda f: ["demo", "--category", "chair", *SMALL], 1, r"'chair'"),
     "demo_iters_zero": (lambda f: ["demo", "--iters", "0", *SMALL], 1, r"iters must be >= 1"),
     "baseline_init_missing": (

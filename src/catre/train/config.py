@@ -195,7 +195,11 @@ def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ValueError(f"override {ov!r}: '{p}' is not a section")
-        node[parts[-1]] = _parse_value(raw)
+        try:
+            node[parts[-1]] = _parse_value(raw)
+        except yaml.YAMLError as exc:
+            detail = str(exc).splitlines()[0]
+            raise ValueError(f"override {ov!r}: the value is not valid YAML ({detail})") from exc
     return d
 
 
