@@ -25,6 +25,7 @@ from catre.cli.main import main
 from catre.data.depth import load_depth
 from catre.data.inits import read_inits
 from catre.data.priors import load_mean_shapes
+from catre.data.results import read_init_json
 from catre.data.synth import SynthConfig, generate_dataset
 from catre.geometry.symmetry import category_id
 from catre.model.checkpoint import CheckpointError
@@ -119,6 +120,16 @@ def _frame(ref: Refiner, **kw: Any) -> Any:
 
 def _batch(n: int) -> dict[str, np.ndarray]:
     return dict(points=np.stack([P] * n), R=np.stack([R0] * n), t=np.stack([T0] * n), s=np.stack([S0] * n))
+
+
+def _init_json(files: dict[str, Path], obj_id: str) -> Path:
+    """An init JSON of one object whose ``obj_id`` is the JSON text ``obj_id``."""
+    path = files["marker"].parent / f"init_{abs(hash(obj_id))}.json"
+    pose = "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.6]]"
+    path.write_text(
+        f'{{"scene_1/0000": [{{"obj_id": {obj_id}, "pose_est": {pose}, "scale_est": [0.1, 0.1, 0.1]}}]}}'
+    )
+    return path
 
 
 class Case(NamedTuple):
@@ -310,6 +321,15 @@ API_CASES: dict[str, Case] = {
         lambda r, f: _frame(r, instance_ids=[1.5]), ValueError, r"^instance_ids"
     ),
     "frame_categories_a_string": Case(lambda r, f: _frame(r, categories="mug"), ValueError, r"^categories"),
+    "init_json_obj_id_overflow": Case(
+        lambda r, f: read_init_json(_init_json(f, "1e400")), ValueError, r"obj_id"
+    ),
+    "init_json_obj_id_fraction": Case(
+        lambda r, f: read_init_json(_init_json(f, "1.5")), ValueError, r"obj_id"
+    ),
+    "init_json_obj_id_bool": Case(
+        lambda r, f: read_init_json(_init_json(f, "true")), ValueError, r"obj_id must be a whole number"
+    ),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"

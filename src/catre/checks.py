@@ -21,6 +21,7 @@ __all__ = [
     "MIN_SIZE",
     "ROTATION_ATOL",
     "as_finite_array",
+    "check_id",
     "check_model_points",
     "check_points",
     "check_pose",
@@ -186,6 +187,22 @@ def check_count(value: Any, name: str, minimum: int = 1) -> int:
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
     if not ok or value < minimum:
         raise ValueError(f"{name} must be a whole number >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_id(value: Any, name: str) -> int:
+    """An integer id from a file (JSON ``1`` or ``1.0``), else a ``ValueError`` naming ``name``:
+    a fraction is not truncated, ``1e400`` (inf), a string or a bool is refused."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if (
+        not ok
+        and isinstance(value, (float, np.floating))
+        and np.isfinite(value)
+        and float(value).is_integer()
+    ):
+        ok = True
+    if not ok or abs(value) > 2**62:
+        raise ValueError(f"{name} must be a whole number, got {value!r}")
     return int(value)
 
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from ..checks import check_rotations
+from ..checks import check_id, check_rotations
 from .camera import Intrinsics
 from .depth import load_depth
 from .io import load_json
@@ -387,7 +387,7 @@ def read_bop_gt(scene: BopScene, im_id: int) -> list[BopGtPose]:
         vf = None
         if infos is not None and "visib_fract" in infos[g]:
             vf = float(_floats([infos[g]["visib_fract"]], 1, f"{where} visib_fract")[0])
-        out.append(BopGtPose(g, int(e["obj_id"]), R, t, vf))
+        out.append(BopGtPose(g, check_id(e["obj_id"], f"{where} obj_id"), R, t, vf))
     return out
 
 
@@ -461,7 +461,7 @@ def read_bop_frame(
         where = f"{d / 'scene_gt.json'} image {im_id} gt {g}"
         if not isinstance(e, Mapping) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(e):
             raise ValueError(f"{where}: expected cam_R_m2c, cam_t_m2c and obj_id")
-        oid = int(e["obj_id"])
+        oid = check_id(e["obj_id"], f"{where} obj_id")
         if oid not in models_info:
             report.skip("unknown_object", f"{where}: obj_id {oid} is not in models_info")
             continue

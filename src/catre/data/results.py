@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from ..checks import ROTATION_ATOL
+from ..checks import ROTATION_ATOL, check_id
 from ..geometry.boxes import mask_box
 from ..geometry.rotations import is_rotation
 from ..geometry.symmetry import CATEGORIES
@@ -396,8 +396,8 @@ def _init_entry(
     missing = [k for k in ("obj_id", "pose_est", "scale_est") if k not in e]
     if missing:
         raise ValueError(f"{where}: missing keys {missing}")
+    cls = check_id(e["obj_id"], f"{where}: obj_id")
     try:
-        cls = int(e["obj_id"])
         pose = np.asarray(e["pose_est"], dtype=np.float64)
         size = np.asarray(e["scale_est"], dtype=np.float64)
     except (TypeError, ValueError) as exc:
