@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,14 @@ from catre.data.bop import (
 )
 from catre.data.camera import CAMERA25, REAL275, Intrinsics
 from catre.data.depth import backproject
-from catre.data.nocs import default_intrinsics, list_frames, read_annotations, read_frame, read_mask
+from catre.data.nocs import (
+    default_intrinsics,
+    list_frames,
+    read_annotations,
+    read_frame,
+    read_label,
+    read_mask,
+)
 from catre.data.results import (
     ImageResult,
     decode_rle,
@@ -498,3 +506,27 @@ def test_bop_scene_in_metres(tmp_path: Path) -> None:
     np.testing.assert_allclose(pts[:, 2], 0.6, rtol=1e-6)
     with pytest.raises(FileNotFoundError, match=r"scene_camera\.json"):
         read_bop_scene(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        ({"class_ids": [1.0, 2.7]}, r"class_ids must hold whole numbers"),
+        ({"instance_ids": [1.5, 2.0]}, r"instance_ids must hold whole numbers"),
+        ({"class_ids": ["1", "6"]}, r"class_ids must hold whole numbers"),
+        ({"handle_visibility": ["no", "yes"]}, r"handle_visibility must hold 0 / 1"),
+        ({"handle_visibility": [2, 1]}, r"handle_visibility must hold 0 / 1"),
+    ],
+)
+def test_label_ids_are_whole_numbers_and_handles_booleans(tmp_path: Path, change: dict, match: str) -> None:
+    """A float class id is not truncated and a handle flag "no" is not read as True: refused,
+    naming the file and the key."""
+    raw = dict(instance_ids=[1, 2], class_ids=[1, 6], rotations=np.stack([np.eye(3)] * 2),
+               translations=np.zeros((2, 3)), scales=[0.1, 0.2])  # fmt: skip
+    path = tmp_path / "0000_label.pkl"
+    path.write_bytes(pickle.dumps({**raw, **change}))
+    with pytest.raises(ValueError, match=f"label file {re.escape(str(path))}: {match}"):
+        read_label(path)
+    path.write_bytes(pickle.dumps({**raw, "class_ids": [1.0, 6.0], "handle_visibility": [1, 0]}))
+    out = read_label(path)
+    assert out["class_ids"].tolist() == [1, 6] and out["handle_visibility"].tolist() == [True, False]

@@ -128,11 +128,11 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
     if missing:
         raise ValueError(f"label file {p} lacks the keys {missing} (has {sorted(raw)})")
     try:
-        ids = np.asarray(raw["instance_ids"]).astype(np.int64).reshape(-1)
+        ids = _whole(raw["instance_ids"], p, "instance_ids").reshape(-1)
         n = len(ids)
         out: dict[str, Any] = {
             "instance_ids": ids,
-            "class_ids": np.asarray(raw["class_ids"]).astype(np.int64).reshape(n),
+            "class_ids": _whole(raw["class_ids"], p, "class_ids").reshape(n),
             "rotations": np.asarray(raw["rotations"], dtype=np.float64).reshape(n, 3, 3),
             "translations": np.asarray(raw["translations"], dtype=np.float64).reshape(n, 3),
             "scales": np.asarray(raw["scales"], dtype=np.float64).reshape(n),
@@ -143,17 +143,35 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
         if "bboxes" in raw:
             out["bboxes"] = np.asarray(raw["bboxes"]).reshape(n, 4)
         if "handle_visibility" in raw:
-            out["handle_visibility"] = np.asarray(raw["handle_visibility"]).reshape(n)
+            hv = np.asarray(raw["handle_visibility"]).reshape(n)
+            if hv.dtype.kind not in "biu" or not np.isin(hv, (0, 1)).all():  # "no" would read as True
+                raise ValueError(
+                    f"label file {p}: handle_visibility must hold 0 / 1 (or bools), got {hv.tolist()}"
+                )
+            out["handle_visibility"] = hv.astype(bool)
         if "model_list" in raw:
             models = [str(m) for m in raw["model_list"]]
             if len(models) != n:
                 raise ValueError(f"model_list has {len(models)} entries for {n} instances")
             out["model_list"] = models
     except (ValueError, TypeError) as exc:
+        if str(exc).startswith(f"label file {p}"):  # already names the file and key
+            raise
         raise ValueError(f"label file {p}: arrays do not agree in length/shape: {exc}") from exc
     if len(set(ids.tolist())) != n:
         raise ValueError(f"label file {p}: repeated instance_ids {ids.tolist()}")
     return out
+
+
+def _whole(value: Any, path: Path, key: str) -> np.ndarray:
+    """``value`` as int64, refused (naming the file and key) unless it holds whole numbers: a float
+    class id such as 2.7 is not truncated."""
+    a = np.asarray(value)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind == "f" and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
+        return a.astype(np.int64)
+    raise ValueError(f"label file {path}: {key} must hold whole numbers, got {a.tolist()[:10]} ({a.dtype})")
 
 
 # ----------------------------------------------------------------------------- intrinsics
