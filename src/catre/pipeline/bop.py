@@ -37,9 +37,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import time
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -68,7 +67,7 @@ from ..data.bop_results import (
     write_bop_results,
 )
 from ..data.depth import load_depth
-from ..data.inits import prepare_output_dir, read_bop_inits
+from ..data.inits import InitFrame, prepare_output_dir, read_bop_inits
 from ..data.io import atomic_write_text
 from ..data.types import ReadReport
 from ..eval.bop import symmetry_transforms
@@ -77,7 +76,8 @@ from ..eval.pose import add, add_accuracy, adds, auc_add
 from ..geometry.symmetry import CATEGORIES
 from ..refiner import FrameRefiner, Refiner
 from ..viz.draw import save_annotated
-from .refine import RefineReport, refine_inits
+from .loop import frames_without_init, run_frames, vis_path
+from .refine import FrameOutcome, RefineReport, refine_inits
 
 __all__ = ["AddReport", "BopEvalReport", "evaluate_add", "evaluate_bop", "parse_categories", "refine_bop"]
 
@@ -120,6 +120,170 @@ def _instance_priors(
     }
 
 
+def _check_bop_args(prior: str, refiner: FrameRefiner, vis: int) -> None:
+    """Refuse a prior the refiner cannot take, and a negative ``vis``."""
+    if prior not in ("instance", "box", "category"):
+        raise ValueError(f"prior must be 'instance', 'box' or 'category', got {prior!r}")
+    if refiner.instance and prior == "category":
+        raise ValueError(
+            f"prior='category': {refiner.name} is an instance-level refiner; use 'instance' or 'box'"
+        )
+    if not refiner.instance and prior == "box":
+        raise ValueError("prior='box' needs an instance-level box-prior model (catre_instance_box)")
+    kind = refiner.config.instance_prior if isinstance(refiner, Refiner) else "fps"  # ICP: the model itself
+    if refiner.instance and (prior == "box") != (kind == "box"):
+        have = "the box-corner prior" if kind == "box" else "the FPS prior (--prior instance)"
+        raise ValueError(f"prior={prior!r}: the model was trained with {have}")
+    if vis < 0:
+        raise ValueError(f"vis must be >= 0, got {vis}")
+
+
+def _bop_priors(
+    refiner: FrameRefiner,
+    prior: str,
+    models_dir: Path,
+    infos: Mapping[int, Any],
+    obj_ids: set[int],
+    names: Mapping[int, str],
+) -> dict[int, np.ndarray] | None:
+    """``{obj_id: prior points}`` (None: the bundled category priors); raises when
+    ``prior="category"`` lacks a category for some object."""
+    if prior == "category":
+        missing = sorted(obj_ids - set(names))
+        if missing:
+            raise ValueError(
+                f"--prior category needs --category OBJ_ID=NAME for every object; missing obj_id(s) {missing}"
+            )
+    if refiner.instance:  # the model in metres; the refiner takes its FPS / box prior from it
+        unit = _instance_priors(models_dir, infos, obj_ids, 1024, refiner.seed)
+        return {oid: (p * infos[oid].size).astype(np.float32) for oid, p in unit.items()}
+    if prior == "instance":
+        return _instance_priors(models_dir, infos, obj_ids, refiner.n_prior or 1024, refiner.seed)
+    return None
+
+
+@dataclass
+class _BopRun:
+    """One :func:`refine_bop` run's state: the frame loop's ``read`` / ``use`` and the rows."""
+
+    refiner: FrameRefiner
+    split: Path
+    out_dir: Path
+    infos: Mapping[int, Any]
+    names: Mapping[int, str]
+    priors: Mapping[int, np.ndarray] | None
+    rows_in: Sequence[Any]
+    masks: str
+    iters: int
+    rep: RefineReport
+    vis: int
+    scenes: dict[int, Any] = field(default_factory=dict)
+    read_report: ReadReport = field(default_factory=ReadReport)
+    rows: dict[int, BopEstimate] = field(default_factory=dict)  # init row -> output row
+    objects: list[dict[str, Any]] = field(default_factory=list)
+
+    def read(self, f: InitFrame) -> tuple[Any, FrameOutcome]:
+        """Read and refine one image."""
+        scene_id, im_id = (int(x) for x in f.frame_id.split("/"))
+        if scene_id not in self.scenes:
+            self.scenes[scene_id] = read_bop_scene(self.split / f"{scene_id:06d}")
+        frame = read_bop_frame(self.scenes[scene_id], im_id, self.infos, names=self.names,
+                               report=self.read_report, mask_dir=self.masks)  # fmt: skip
+        pri = np.stack([self.priors[o.class_id] for o in f.objects]) if self.priors is not None else None
+        return frame, refine_inits(self.refiner, f, frame, self.iters, prior=pri)
+
+    def use(self, f: InitFrame, got: tuple[Any, FrameOutcome]) -> None:
+        """One output row and one ``refine_info`` entry per init row of the image."""
+        frame, res = got
+        rep = self.rep
+        rep.done += 1
+        rep.t_refine += res.seconds
+        rep.n_obj += int(sum(bool(s) for s in res.mask_source))
+        scene_id, im_id = (int(x) for x in f.frame_id.split("/"))
+        for j, o in enumerate(f.objects):
+            x = self.rows_in[o.index]
+            ok = bool(res.ok[j])
+            rep.n_failed += not ok
+            if ok:
+                R, t_box = res.final[0][j], res.final[1][j]
+                t = box_to_model_translation(R, t_box, self.infos[x.obj_id].center) * 1e3  # m -> mm
+                self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, R, t, res.seconds)
+            else:  # not refined: the init, bit for bit
+                self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
+            self.objects[o.index] = _object_entry(o.index, scene_id, im_id, x, res, j, ok)
+        if len(rep.vis) < self.vis:
+            try:
+                rep.vis.append(save_annotated(
+                    vis_path(self.out_dir, f.frame_id), frame.color, frame.intrinsics,
+                    gt=[(g.R, g.t, g.size) for g in frame.objects],
+                    init=[p for p, m in zip(zip(*res.init, strict=True), res.mask_source, strict=True) if m],
+                    refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
+                ))  # fmt: skip
+            except (ValueError, FileNotFoundError) as exc:
+                tqdm.write(f"no picture of image {f.frame_id}: {exc}")
+
+
+def _object_entry(
+    index: int, scene_id: int, im_id: int, x: Any, res: FrameOutcome, j: int, ok: bool
+) -> dict[str, Any]:
+    """The ``refine_info.json`` entry of init row ``index`` (object ``j`` of its image)."""
+    return {
+        "init_row": index,
+        "scene_id": scene_id,
+        "im_id": im_id,
+        "obj_id": x.obj_id,
+        "score": x.score,
+        "gt_index": res.gt_ids[j],
+        "ok": ok,
+        "error": res.errors[j],
+        "reason": res.reasons[j],
+        "refined_size_m": [float(v) for v in res.final[2][j]] if ok else None,
+        "n_points": int(res.n_valid[j]),
+        "fit": float(res.fit[j]) if ok else None,
+    }
+
+
+def _bop_info(
+    run: _BopRun, init: str | os.PathLike[str], models_dir: Path, prior: str, n_images: int
+) -> dict[str, Any]:
+    """What ``refine_info.json`` holds: the settings, the counts and one entry per init row."""
+    refiner, rep, objects = run.refiner, run.rep, run.objects
+    n_failed_rows = sum(1 for o in objects if o and not o["ok"])
+    return {
+        "format": "bop",
+        "method": refiner.name,
+        "data": str(run.split),
+        "models": str(models_dir),
+        "init": str(init),
+        "prior": prior,
+        "masks": run.masks,
+        "categories": {str(k): v for k, v in sorted(run.names.items())},
+        "iters": run.iters,
+        "n_obs": refiner.n_obs,
+        "n_prior": refiner.n_prior or 1024,
+        "refiner": refiner.settings(),
+        "precision": rep.precision,
+        "device": rep.device,
+        "seed": refiner.seed,
+        "note": "results.csv holds the refined poses (model origin, mm); rows with ok False were not "
+        "refined and keep the init pose; time = observation + refinement seconds of the image; rows "
+        "of broken images are not written",
+        "counts": {
+            "images": n_images,
+            "images_refined": rep.done,
+            "images_broken": len(rep.broken),
+            "init_rows": len(run.rows_in),
+            "rows_written": len(run.rows),
+            "objects_refined": len(run.rows) - n_failed_rows,
+            "objects_not_refined": n_failed_rows,
+            "not_refined_reasons": dict(Counter(o["reason"] for o in objects if o and not o["ok"])),
+            "read_skips": dict(run.read_report.skipped),
+        },
+        "broken_images": rep.broken,
+        "objects": [o for o in objects if o],
+    }
+
+
 def refine_bop(
     data: str | os.PathLike[str],
     models: str | os.PathLike[str],
@@ -145,20 +309,7 @@ def refine_bop(
         FileNotFoundError / ValueError: missing directories or files, a malformed CSV, obj_ids
         without a models_info entry, ``prior="category"`` without a category for every object.
     """
-    if prior not in ("instance", "box", "category"):
-        raise ValueError(f"prior must be 'instance', 'box' or 'category', got {prior!r}")
-    if refiner.instance and prior == "category":
-        raise ValueError(
-            f"prior='category': {refiner.name} is an instance-level refiner; use 'instance' or 'box'"
-        )
-    if not refiner.instance and prior == "box":
-        raise ValueError("prior='box' needs an instance-level box-prior model (catre_instance_box)")
-    kind = refiner.config.instance_prior if isinstance(refiner, Refiner) else "fps"  # ICP: the model itself
-    if refiner.instance and (prior == "box") != (kind == "box"):
-        have = "the box-corner prior" if kind == "box" else "the FPS prior (--prior instance)"
-        raise ValueError(f"prior={prior!r}: the model was trained with {have}")
-    if vis < 0:
-        raise ValueError(f"vis must be >= 0, got {vis}")
+    _check_bop_args(prior, refiner, vis)
     iters = refiner.resolve_iters(iters)
     split, models_dir = Path(data), Path(models)
     if not split.is_dir():
@@ -168,124 +319,20 @@ def refine_bop(
     infos = load_models_info(models_dir / "models_info.json")
     names = parse_categories(categories, list(infos))
     frames, rows_in = read_bop_inits(init, infos, names)
-    obj_ids = {e.obj_id for e in rows_in}
-    if prior == "category":
-        missing = sorted(obj_ids - set(names))
-        if missing:
-            raise ValueError(
-                f"--prior category needs --category OBJ_ID=NAME for every object; missing obj_id(s) {missing}"
-            )
-    n_prior = refiner.n_prior or 1024
-    if refiner.instance:  # the model in metres; the refiner takes its FPS / box prior from it
-        unit = _instance_priors(models_dir, infos, obj_ids, 1024, refiner.seed)
-        priors = {oid: (p * infos[oid].size).astype(np.float32) for oid, p in unit.items()}
-    elif prior == "instance":
-        priors = _instance_priors(models_dir, infos, obj_ids, n_prior, refiner.seed)
-    else:
-        priors = None
+    priors = _bop_priors(refiner, prior, models_dir, infos, {e.obj_id for e in rows_in}, names)
     out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
                        device=refiner.settings()["device"],
                        precision=refiner.settings()["precision"])  # fmt: skip
-
-    scenes: dict[int, Any] = {}
-    read_report = ReadReport()
-    rows: dict[int, BopEstimate] = {}  # init row -> output row
-    objects: list[dict[str, Any]] = [{} for _ in rows_in]
-    tic_all = time.perf_counter()
-    for f in tqdm(frames, desc=f"catre refine ({refiner.name})", unit="image", disable=not progress):
-        scene_id, im_id = (int(x) for x in f.frame_id.split("/"))
-        try:
-            if scene_id not in scenes:
-                scenes[scene_id] = read_bop_scene(split / f"{scene_id:06d}")
-            frame = read_bop_frame(scenes[scene_id], im_id, infos, names=names, report=read_report,
-                                   mask_dir=masks)  # fmt: skip
-            pri = np.stack([priors[o.class_id] for o in f.objects]) if priors is not None else None
-            res = refine_inits(refiner, f, frame, iters, prior=pri)
-        except (ValueError, FileNotFoundError) as exc:
-            rep.broken[f.frame_id] = str(exc)
-            tqdm.write(f"skipped image {f.frame_id}: {exc}")
-            continue
-        rep.done += 1
-        rep.t_refine += res.seconds
-        rep.n_obj += int(sum(bool(s) for s in res.mask_source))
-        for j, o in enumerate(f.objects):
-            x = rows_in[o.index]
-            ok = bool(res.ok[j])
-            rep.n_failed += not ok
-            if ok:
-                R, t_box = res.final[0][j], res.final[1][j]
-                t = box_to_model_translation(R, t_box, infos[x.obj_id].center) * 1e3  # m -> mm
-                rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, R, t, res.seconds)
-            else:  # not refined: the init, bit for bit
-                rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
-            objects[o.index] = {
-                "init_row": o.index,
-                "scene_id": scene_id,
-                "im_id": im_id,
-                "obj_id": x.obj_id,
-                "score": x.score,
-                "gt_index": res.gt_ids[j],
-                "ok": ok,
-                "error": res.errors[j],
-                "reason": res.reasons[j],
-                "refined_size_m": [float(v) for v in res.final[2][j]] if ok else None,
-                "n_points": int(res.n_valid[j]),
-                "fit": float(res.fit[j]) if ok else None,
-            }
-        if len(rep.vis) < vis:
-            try:
-                rep.vis.append(save_annotated(
-                    out_dir / "vis" / (f.frame_id.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
-                    gt=[(g.R, g.t, g.size) for g in frame.objects],
-                    init=[p for p, m in zip(zip(*res.init, strict=True), res.mask_source, strict=True) if m],
-                    refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
-                ))  # fmt: skip
-            except (ValueError, FileNotFoundError) as exc:
-                tqdm.write(f"no picture of image {f.frame_id}: {exc}")
-    rep.wall = time.perf_counter() - tic_all
-
-    write_bop_results(out_dir / "results.csv", [rows[i] for i in sorted(rows)])
-    n_failed_rows = sum(1 for o in objects if o and not o["ok"])
-    info = {
-        "format": "bop",
-        "method": refiner.name,
-        "data": str(split),
-        "models": str(models_dir),
-        "init": str(init),
-        "prior": prior,
-        "masks": masks,
-        "categories": {str(k): v for k, v in sorted(names.items())},
-        "iters": iters,
-        "n_obs": refiner.n_obs,
-        "n_prior": n_prior,
-        "refiner": refiner.settings(),
-        "precision": rep.precision,
-        "device": rep.device,
-        "seed": refiner.seed,
-        "note": "results.csv holds the refined poses (model origin, mm); rows with ok False were not "
-        "refined and keep the init pose; time = observation + refinement seconds of the image; rows "
-        "of broken images are not written",
-        "counts": {
-            "images": len(frames),
-            "images_refined": rep.done,
-            "images_broken": len(rep.broken),
-            "init_rows": len(rows_in),
-            "rows_written": len(rows),
-            "objects_refined": len(rows) - n_failed_rows,
-            "objects_not_refined": n_failed_rows,
-            "not_refined_reasons": dict(Counter(o["reason"] for o in objects if o and not o["ok"])),
-            "read_skips": dict(read_report.skipped),
-        },
-        "broken_images": rep.broken,
-        "objects": [o for o in objects if o],
-    }
+    run = _BopRun(refiner, split, out_dir, infos, names, priors, rows_in, masks, iters, rep, vis,
+                  objects=[{} for _ in rows_in])  # fmt: skip
+    rep.wall = run_frames(frames, lambda f: f.frame_id, run.read, run.use, rep.broken,
+                          desc=f"catre refine ({refiner.name})", unit="image", progress=progress)  # fmt: skip
+    write_bop_results(out_dir / "results.csv", [run.rows[i] for i in sorted(run.rows)])
+    info = _bop_info(run, init, models_dir, prior, len(frames))
     atomic_write_text(out_dir / "refine_info.json", json.dumps(info, indent=2) + "\n")
-    rep.n_failed = n_failed_rows
-    try:
-        rep.n_without_init = max(len(list_bop_frames(split)) - len(frames), 0)
-    except (ValueError, FileNotFoundError):
-        rep.n_without_init = 0
+    rep.n_failed = info["counts"]["objects_not_refined"]
+    rep.n_without_init = frames_without_init(lambda: len(list_bop_frames(split)), len(frames))
     return rep
 
 
@@ -338,6 +385,62 @@ def _image_width(scene_dir: Path, im_id: int) -> int:
     raise FileNotFoundError(f"{scene_dir}: no depth/rgb image for image {im_id} (its width scales MSPD)")
 
 
+def _images_to_evaluate(
+    split: Path, targets: str | os.PathLike[str] | None, scene: Callable[[int], Any]
+) -> dict[tuple[int, int], dict[int, int] | None]:
+    """The images to evaluate; with a targets file, which objects and how many instances."""
+    todo: dict[tuple[int, int], dict[int, int] | None] = {}
+    if targets:
+        listed: dict[tuple[int, int], dict[int, int]] = {}
+        for tg in read_bop_targets(targets):
+            listed.setdefault((tg.scene_id, tg.im_id), {})[tg.obj_id] = tg.inst_count
+        todo.update(listed)
+    else:
+        for sd, im in list_bop_frames(split):
+            if scene(int(sd.name)).gt.get(im):
+                todo[(int(sd.name), im)] = None
+    if not todo:
+        raise ValueError(f"{split}: no image with ground truth to evaluate")
+    return todo
+
+
+def _evaluate_one(
+    key: tuple[int, int],
+    counts: dict[int, int] | None,
+    sc: Any,
+    gt: Sequence[Any],
+    e: Sequence[BopEstimate],
+    objs: Mapping[int, Any],
+    errs: tuple[str, ...],
+    targets: str | os.PathLike[str] | None,
+    *,
+    visib_min: float,
+    vsd_delta: float,
+) -> list[Any]:
+    """The per-gt errors of one image (:func:`catre.eval.bop_protocol.evaluate_image`)."""
+    im = key[1]
+    if counts is not None:
+        absent = sorted(set(counts) - {g.obj_id for g in gt})
+        if absent:
+            raise ValueError(f"{targets}: scene {key[0]} image {im} has no gt of obj_id {absent}")
+    if im not in sc.camera or "cam_K" not in sc.camera[im]:
+        raise ValueError(f"{sc.scene_dir / 'scene_camera.json'}: no cam_K for image {im}")
+    cam = sc.camera[im]
+    K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+    depth = None
+    if "vsd" in errs:
+        depth = load_depth(sc.scene_dir / "depth" / f"{im:06d}.png").astype(np.float64)
+        depth *= float(cam.get("depth_scale", 1.0))  # raw * depth_scale = mm
+    width = depth.shape[1] if depth is not None else _image_width(sc.scene_dir, im)
+    return evaluate_image(
+        key[0], im, [x.obj_id for x in e], [x.score for x in e],
+        np.array([x.R for x in e]).reshape(-1, 3, 3), np.array([x.t for x in e]).reshape(-1, 3),
+        [g.obj_id for g in gt], np.array([g.R for g in gt]).reshape(-1, 3, 3),
+        np.array([g.t for g in gt]).reshape(-1, 3), [g.visib_fract for g in gt], objs, K, width,
+        errors=errs, depth=depth, inst_counts=counts, visib_min=visib_min, vsd_delta=vsd_delta,
+    )  # fmt: skip
+
+
 def evaluate_bop(
     results: str | os.PathLike[str],
     data: str | os.PathLike[str],
@@ -378,48 +481,16 @@ def evaluate_bop(
             scenes[scene_id] = read_bop_scene(split / f"{scene_id:06d}")
         return scenes[scene_id]
 
-    # the images to evaluate; with a targets file, which objects and how many instances
-    todo: dict[tuple[int, int], dict[int, int] | None] = {}
-    if targets:
-        listed: dict[tuple[int, int], dict[int, int]] = {}
-        for tg in read_bop_targets(targets):
-            listed.setdefault((tg.scene_id, tg.im_id), {})[tg.obj_id] = tg.inst_count
-        todo.update(listed)
-    else:
-        for sd, im in list_bop_frames(split):
-            if scene(int(sd.name)).gt.get(im):
-                todo[(int(sd.name), im)] = None
-    if not todo:
-        raise ValueError(f"{split}: no image with ground truth to evaluate")
+    todo = _images_to_evaluate(split, targets, scene)
     gts = {key: read_bop_gt(scene(key[0]), key[1]) for key in todo}
     obj_ids = {g.obj_id for lst in gts.values() for g in lst}
     objs = _bop_models(models_dir, obj_ids, "vsd" in errs)
 
     per_image = []
     for key, counts in tqdm(todo.items(), desc="catre eval bop", unit="image", disable=not progress):
-        sc, im = scene(key[0]), key[1]
-        gt = gts[key]
-        if counts is not None:
-            absent = sorted(set(counts) - {g.obj_id for g in gt})
-            if absent:
-                raise ValueError(f"{targets}: scene {key[0]} image {im} has no gt of obj_id {absent}")
-        if im not in sc.camera or "cam_K" not in sc.camera[im]:
-            raise ValueError(f"{sc.scene_dir / 'scene_camera.json'}: no cam_K for image {im}")
-        cam = sc.camera[im]
-        K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-        depth = None
-        if "vsd" in errs:
-            depth = load_depth(sc.scene_dir / "depth" / f"{im:06d}.png").astype(np.float64)
-            depth *= float(cam.get("depth_scale", 1.0))  # raw * depth_scale = mm
-        width = depth.shape[1] if depth is not None else _image_width(sc.scene_dir, im)
         e = [ests[i] for i in by_image.get(key, [])]
-        per_image += evaluate_image(
-            key[0], im, [x.obj_id for x in e], [x.score for x in e],
-            np.array([x.R for x in e]).reshape(-1, 3, 3), np.array([x.t for x in e]).reshape(-1, 3),
-            [g.obj_id for g in gt], np.array([g.R for g in gt]).reshape(-1, 3, 3),
-            np.array([g.t for g in gt]).reshape(-1, 3), [g.visib_fract for g in gt], objs, K, width,
-            errors=errs, depth=depth, inst_counts=counts, visib_min=visib_min, vsd_delta=vsd_delta,
-        )  # fmt: skip
+        per_image += _evaluate_one(key, counts, scene(key[0]), gts[key], e, objs, errs, targets,
+                                   visib_min=visib_min, vsd_delta=vsd_delta)  # fmt: skip
     report = BopReport(per_image, errs)
     if report.n_gt() == 0:
         raise ValueError(f"{split}: no valid gt instance (visib_fract >= {visib_min}) to evaluate")

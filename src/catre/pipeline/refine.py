@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
 from ..baselines import IcpRefiner, NoRefiner
 from ..data.inits import (
@@ -57,6 +56,7 @@ from ..model.catre import CATRE
 from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
 from ..refiner import FrameRefiner, FrameRefineResult, RefineOptions, Refiner, get_options
 from ..viz.draw import save_annotated
+from .loop import frames_without_init, run_frames, vis_path
 
 __all__ = [
     "METHODS",
@@ -197,14 +197,7 @@ def refine_inits(
     B = len(objs)
     init = poses_of(objs)
     if isinstance(refiner, NoRefiner):
-        src = [""] * B
-        gids: list[int | None] = [None] * B
-        notes: list[str] = []
-        if frame is not None:
-            _, how, gids, notes = init_masks(inits, frame, exclusive)
-            src = [h or "" for h in how]
-        return FrameOutcome(init, init, [init, init], np.ones(B, bool), [""] * B, [""] * B, src, gids,
-                            np.zeros(B, np.int64), 0.0, notes, None, np.full(B, np.nan))  # fmt: skip
+        return _unrefined(inits, frame, exclusive, init)
     if frame is None:
         raise ValueError(f"frame {inits.frame_id}: {refiner.name} needs the frame's depth and masks")
     tic = time.perf_counter()
@@ -239,12 +232,7 @@ def refine_inits(
             reasons[i] = "" if out.ok[k] else _reason(out, k)
         n_valid[sel] = out.n_valid
         fit[sel] = out.fit
-        for Rk, tk, sk in out.history:
-            step = tuple(a.copy() for a in init)
-            keep = sel[out.ok]
-            good = np.flatnonzero(out.ok)
-            step[0][keep], step[1][keep], step[2][keep] = Rk[good], tk[good], sk[good]
-            hist.append(step)  # type: ignore[arg-type]
+        hist += _refined_history(init, sel, out)
     else:
         hist.append(init)
     seconds = time.perf_counter() - tic
@@ -263,6 +251,37 @@ def refine_inits(
         out,
         fit,
     )
+
+
+def _unrefined(
+    inits: InitFrame, frame: Frame | None, exclusive: bool, init: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> FrameOutcome:
+    """The outcome of :class:`~catre.baselines.NoRefiner`: every object kept at its init, the
+    masks found only to be reported."""
+    B = len(inits.objects)
+    src = [""] * B
+    gids: list[int | None] = [None] * B
+    notes: list[str] = []
+    if frame is not None:
+        _, how, gids, notes = init_masks(inits, frame, exclusive)
+        src = [h or "" for h in how]
+    return FrameOutcome(init, init, [init, init], np.ones(B, bool), [""] * B, [""] * B, src, gids,
+                        np.zeros(B, np.int64), 0.0, notes, None, np.full(B, np.nan))  # fmt: skip
+
+
+def _refined_history(
+    init: tuple[np.ndarray, np.ndarray, np.ndarray], sel: np.ndarray, out: FrameRefineResult
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """One pose per iteration of ``out``, for all the frame's objects: the refined objects
+    (``sel[out.ok]``) at that iteration's pose, every other one at its init."""
+    hist: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for Rk, tk, sk in out.history:
+        step = tuple(a.copy() for a in init)
+        keep = sel[out.ok]
+        good = np.flatnonzero(out.ok)
+        step[0][keep], step[1][keep], step[2][keep] = Rk[good], tk[good], sk[good]
+        hist.append(step)  # type: ignore[arg-type]
+    return hist
 
 
 def _reason(out: FrameRefineResult, k: int) -> str:
@@ -362,6 +381,100 @@ def _output_result(inits: InitFrame, frame: Frame | None) -> tuple[Any, list[str
     return result, notes
 
 
+def _check_dataset_args(data: str | os.PathLike[str] | None, refiner: FrameRefiner, vis: int) -> Path | None:
+    """The data root; raises on arguments that cannot run."""
+    if vis < 0:
+        raise ValueError(f"vis must be >= 0, got {vis}")
+    if refiner.instance:
+        raise ValueError(
+            f"{refiner.name} is an instance-level refiner: it needs each object's CAD model, which NOCS "
+            "data sets do not carry; refine BOP data (--format bop) with it"
+        )
+    return Path(data) if data is not None else None
+
+
+def _read_dataset_inits(
+    root: Path | None, init: str | os.PathLike[str], refiner: FrameRefiner
+) -> tuple[list[InitFrame], list[str]]:
+    """The init frames and their output names; raises when they cannot be refined or written."""
+    if root is not None and not root.is_dir():
+        raise FileNotFoundError(f"data directory not found: {root}")
+    frames = read_inits(init)
+    if not frames:
+        raise ValueError(f"init {init} holds no frames")
+    none = isinstance(refiner, NoRefiner)
+    if root is None and not (none and all(f.result is not None for f in frames)):
+        raise ValueError(f"{refiner.name} needs data (the frames' depth and masks; a JSON init's gt)")
+    names = [output_name(f) for f in frames]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{init}: several results name the same frame; output names would clash")
+    return frames, names
+
+
+@dataclass
+class _NocsRun:
+    """One :func:`refine_dataset` run's state: the frame loop's ``before`` / ``read`` / ``use``."""
+
+    refiner: FrameRefiner
+    root: Path | None
+    out_dir: Path
+    iters: int
+    info: dict[str, Any]
+    rep: RefineReport
+    vis: int
+    resume: bool
+    notes: set[str] = field(default_factory=set)
+
+    def before(self, item: tuple[InitFrame, str]) -> bool:
+        """A frame an earlier run wrote (``resume``): counted and skipped."""
+        if self.resume and (self.out_dir / item[1]).is_file():
+            self.rep.resumed += 1
+            self.rep.done += 1
+            return True
+        return False
+
+    def read(self, item: tuple[InitFrame, str]) -> tuple[Frame | None, FrameOutcome, list[str]]:
+        """Read, refine and write one frame."""
+        f, name = item
+        frame = read_frame(self.root, f.frame_id) if self.root is not None else None
+        result, fnotes = _output_result(f, frame)
+        res = refine_inits(self.refiner, f, frame, self.iters)
+        preds = result.pred
+        RTs, scales = _iteration_arrays(result, res.history)
+        final = res.final
+        result.pred = [_with_pose(o, final[0][i], final[1][i], final[2][i]) for i, o in enumerate(preds)]
+        extra = {
+            "pred_RTs_iter": RTs,
+            "pred_scales_iter": scales,
+            "refine_ok": res.ok.copy(),
+            "refine_errors": res.errors,
+            "refine_reasons": res.reasons,
+            "refine_mask_source": res.mask_source,
+            "refine_fit": res.fit.copy(),
+            "refine_info": {**self.info, "notes": sorted(set(fnotes))},
+        }
+        write_results_pkl(self.out_dir / name, result, extra)
+        return frame, res, fnotes
+
+    def use(self, item: tuple[InitFrame, str], got: tuple[Frame | None, FrameOutcome, list[str]]) -> None:
+        """Count a written frame in the report (and draw it while ``vis`` asks for more)."""
+        f, rep = item[0], self.rep
+        frame, res, fnotes = got
+        self.notes.update(fnotes)
+        self.notes.update(res.notes)
+        rep.done += 1
+        rep.t_refine += res.seconds
+        if not isinstance(self.refiner, NoRefiner):
+            rep.n_obj += len(res.ok)
+            rep.n_failed += int((~res.ok).sum())
+        if len(rep.vis) < self.vis and frame is not None:
+            rep.vis.append(save_annotated(
+                vis_path(self.out_dir, f.frame_id), frame.color, frame.intrinsics,
+                gt=[(o.R, o.t, o.size) for o in frame.objects], init=list(zip(*res.init, strict=True)),
+                refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
+            ))  # fmt: skip
+
+
 def refine_dataset(
     data: str | os.PathLike[str] | None,
     init: str | os.PathLike[str],
@@ -396,26 +509,9 @@ def refine_dataset(
     Raises:
         FileNotFoundError / ValueError: ``data`` or ``init`` missing or unreadable as a whole.
     """
-    if vis < 0:
-        raise ValueError(f"vis must be >= 0, got {vis}")
-    if refiner.instance:
-        raise ValueError(
-            f"{refiner.name} is an instance-level refiner: it needs each object's CAD model, which NOCS "
-            "data sets do not carry; refine BOP data (--format bop) with it"
-        )
+    root = _check_dataset_args(data, refiner, vis)
     iters = refiner.resolve_iters(iters)
-    root = Path(data) if data is not None else None
-    if root is not None and not root.is_dir():
-        raise FileNotFoundError(f"data directory not found: {root}")
-    frames = read_inits(init)
-    if not frames:
-        raise ValueError(f"init {init} holds no frames")
-    none = isinstance(refiner, NoRefiner)
-    if root is None and not (none and all(f.result is not None for f in frames)):
-        raise ValueError(f"{refiner.name} needs data (the frames' depth and masks; a JSON init's gt)")
-    names = [output_name(f) for f in frames]
-    if len(set(names)) != len(names):
-        raise ValueError(f"{init}: several results name the same frame; output names would clash")
+    frames, names = _read_dataset_inits(root, init, refiner)
     out_dir = prepare_output_dir(out, overwrite, resume=resume)
     settings = refiner.settings()
     rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
@@ -428,55 +524,13 @@ def refine_dataset(
         "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
         "[k] the pose after iteration k",
     }
-    notes: set[str] = set()
-    tic_all = time.perf_counter()
-    for f, name in tqdm(list(zip(frames, names, strict=True)), desc=f"catre refine ({refiner.name})",
-                        unit="frame", disable=not progress):  # fmt: skip
-        if resume and (out_dir / name).is_file():
-            rep.resumed += 1
-            rep.done += 1
-            continue
-        try:
-            frame = read_frame(root, f.frame_id) if root is not None else None
-            result, fnotes = _output_result(f, frame)
-            res = refine_inits(refiner, f, frame, iters)
-            preds = result.pred
-            RTs, scales = _iteration_arrays(result, res.history)
-            final = res.final
-            result.pred = [_with_pose(o, final[0][i], final[1][i], final[2][i]) for i, o in enumerate(preds)]
-            extra = {
-                "pred_RTs_iter": RTs,
-                "pred_scales_iter": scales,
-                "refine_ok": res.ok.copy(),
-                "refine_errors": res.errors,
-                "refine_reasons": res.reasons,
-                "refine_mask_source": res.mask_source,
-                "refine_fit": res.fit.copy(),
-                "refine_info": {**info, "notes": sorted(set(fnotes))},
-            }
-            write_results_pkl(out_dir / name, result, extra)
-        except (ValueError, FileNotFoundError) as exc:
-            rep.broken[f.frame_id] = str(exc)
-            tqdm.write(f"skipped frame {f.frame_id}: {exc}")
-            continue
-        notes.update(fnotes)
-        notes.update(res.notes)
-        rep.done += 1
-        rep.t_refine += res.seconds
-        if not none:
-            rep.n_obj += len(res.ok)
-            rep.n_failed += int((~res.ok).sum())
-        if len(rep.vis) < vis and frame is not None:
-            rep.vis.append(save_annotated(
-                out_dir / "vis" / (f.frame_id.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
-                gt=[(o.R, o.t, o.size) for o in frame.objects], init=list(zip(*res.init, strict=True)),
-                refined=[p for p, k in zip(zip(*final, strict=True), res.ok, strict=True) if k],
-            ))  # fmt: skip
-    rep.wall = time.perf_counter() - tic_all
-    rep.notes = sorted(notes)
+    run = _NocsRun(refiner, root, out_dir, iters, info, rep, vis, resume)
+    rep.wall = run_frames(
+        list(zip(frames, names, strict=True)), lambda item: item[0].frame_id, run.read, run.use,
+        rep.broken, desc=f"catre refine ({refiner.name})", unit="frame", progress=progress,
+        before=run.before,
+    )  # fmt: skip
+    rep.notes = sorted(run.notes)
     if root is not None:
-        try:
-            rep.n_without_init = max(len(list_frames(root)) - rep.done - len(rep.broken), 0)
-        except (ValueError, FileNotFoundError):
-            rep.n_without_init = 0
+        rep.n_without_init = frames_without_init(lambda: len(list_frames(root)), rep.done + len(rep.broken))
     return rep

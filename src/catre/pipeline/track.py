@@ -36,18 +36,18 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
-from ..data.inits import assign_gt, frame_key, prepare_output_dir, read_inits, results_name
+from ..data.inits import InitFrame, assign_gt, frame_key, prepare_output_dir, read_inits, results_name
 from ..data.io import atomic_write_text
 from ..data.nocs import list_frames, read_frame
 from ..data.results import ImageResult, result_to_dict, write_results_pkl
-from ..data.types import ObjectAnnotation
+from ..data.types import Frame, ObjectAnnotation
 from ..eval.tracking import pair_tracking_results
 from ..geometry.transforms import srt_from_pose
 from ..refiner import Refiner
 from ..track import CAPTRA_JITTER, Tracker, jitter_pose
 from ..viz.draw import save_annotated
+from .loop import run_frames, vis_path
 
 __all__ = ["TrackRunReport", "sequences", "track_sequences"]
 
@@ -138,6 +138,145 @@ class TrackRunReport:
         return self.updates / self.seconds if self.seconds > 0 else float("nan")
 
 
+def _read_track_inits(
+    init: str | os.PathLike[str] | None, data: Any, seqs: dict[str, list[str]], rep: TrackRunReport
+) -> dict[str, InitFrame] | None:
+    """``{frame key: init frame}`` of ``init`` (None without one); lists in ``rep`` the frames
+    ``data`` lacks, and raises when it lacks them all."""
+    if init is None:
+        return None
+    init_frames = read_inits(init)
+    by_key = {frame_key(f.frame_id): f for f in init_frames}
+    in_data = {frame_key(f) for fids in seqs.values() for f in fids}
+    rep.init_not_in_data = [f.frame_id for f in init_frames if frame_key(f.frame_id) not in in_data]
+    if len(rep.init_not_in_data) == len(init_frames):
+        raise ValueError(f"--init {init}: none of its {len(init_frames)} frame(s) is in --data {data}")
+    return by_key
+
+
+@dataclass
+class _TrackRun:
+    """One :func:`track_sequences` run's state: the frame loop's ``before`` / ``read`` / ``use``
+    over the frames of every sequence in order, one :class:`~catre.Tracker` per sequence."""
+
+    refiner: Refiner
+    root: Path
+    by_key: dict[str, InitFrame] | None
+    jitter: str
+    seed: int
+    vis: int
+    rep: TrackRunReport
+    tracker_args: dict[str, Any]
+    written: list[dict[str, Any]] = field(default_factory=list)  # each results file, for the metrics
+    scene: str | None = None
+    tracker: Tracker = field(init=False)
+    seen: set[int] = field(default_factory=set)
+    started: set[int] = field(default_factory=set)
+
+    def before(self, item: tuple[str, str]) -> bool:
+        """A new sequence: close the last one and start a fresh tracker."""
+        if item[0] != self.scene:
+            self.end_scene()
+            self.scene, self.seen, self.started = item[0], set(), set()
+            self.tracker = Tracker(self.refiner, **self.tracker_args)
+        return False
+
+    def end_scene(self) -> None:
+        """List the objects the sequence saw but never tracked."""
+        if self.scene is not None and self.seen - self.started:
+            self.rep.untracked[self.scene] = sorted(self.seen - self.started)
+
+    def read(self, item: tuple[str, str]) -> Frame:
+        """Read one frame (a broken one makes the next frame non-consecutive: re-initialised)."""
+        return read_frame(self.root, item[1])
+
+    def inits(self, fid: str, frame_no: int, frame: Frame) -> dict[int, tuple[Any, Any, Any]]:
+        """The inits the frame offers: the init file's entries, else the (jittered) gt of the
+        objects that need one."""
+        rep = self.rep
+        if self.by_key is not None:
+            # the file's entries of this frame; the tracker uses them only for objects that
+            # need an init, and reports the others of those as "no_init" (not tracked here)
+            entry = self.by_key.get(frame_key(fid))
+            objs = entry.objects if entry is not None else []
+            ids, _, notes = assign_gt(objs, frame.objects, exclusive=True, skip_own_masks=False)
+            rep.unmatched += [f"{fid}: {n}" for n in notes]
+            rep.unmatched += [
+                f"{fid}: {o.source} ({o.category}): no labelled {o.category} left"
+                for o, g in zip(objs, ids, strict=True)
+                if g is None and o.gt_inst_id is None
+            ]
+            return {g: (o.R, o.t, o.s) for o, g in zip(objs, ids, strict=True) if g is not None}
+        # new, lost or non-consecutive objects start again from their (jittered) ground truth
+        return {
+            o.inst_id: (o.R, o.t, o.size)
+            if self.jitter == "none"
+            else jitter_pose(
+                o.R, o.t, o.size, CAPTRA_JITTER, _jitter_rng(self.seed, self.scene, o.inst_id, frame_no)
+            )
+            for o in frame.objects
+            if self.tracker.needs_init(o.inst_id, frame_no)
+        }  # fmt: skip
+
+    def use(self, item: tuple[str, str], frame: Frame) -> None:
+        """Step the tracker on one frame, count its updates, write its results file."""
+        fid, rep = item[1], self.rep
+        frame_no = int(fid.rpartition("/")[2])
+        masks = {o.inst_id: frame.mask == o.inst_id for o in frame.objects}
+        cats = {o.inst_id: o.category for o in frame.objects}
+        inits = self.inits(fid, frame_no, frame)
+        tic = time.perf_counter()
+        ups = self.tracker.step(
+            frame_no, frame.depth, frame.intrinsics, masks, cats, inits, frame.depth_scale
+        )
+        rep.seconds += time.perf_counter() - tic
+        rep.frames += 1
+        self.seen.update(masks)
+        self.started.update(k for k, u in ups.items() if u.R is not None)
+        rep.no_init_updates += sum(u.status == "no_init" for u in ups.values())
+        have = [o for o in frame.objects if ups[o.inst_id].R is not None]
+        u_have = [ups[o.inst_id] for o in have]
+        rep.updates += len(u_have)
+        rep.reinits += sum(u.reinit for u in u_have)
+        rep.lost += sum(u.status == "lost" for u in u_have)
+        rep.predicted += sum(u.predicted for u in u_have)
+        self.written.append(_write_track_frame(rep.out, fid, frame, have, u_have))
+        if len(rep.vis) < self.vis:
+            rep.vis.append(save_annotated(
+                vis_path(rep.out, fid), frame.color, frame.intrinsics,
+                gt=[(o.R, o.t, o.size) for o in have], init=[u.init for u in u_have],
+                refined=[(u.R, u.t, u.s) for u in u_have],
+            ))  # fmt: skip
+
+
+def _write_track_frame(out: Path, fid: str, frame: Frame, have: list[Any], u_have: list[Any]) -> dict:
+    """Write the results file of one tracked frame; return what it holds less the bulk (the same
+    arrays as the file, for the metrics)."""
+    preds = [
+        ObjectAnnotation(
+            inst_id=j, category=o.category, class_id=o.class_id, R=u.R, t=u.t, size=u.s,
+            handle_visible=o.handle_visible, bbox=o.bbox or (0, 0, 0, 0), score=1.0,
+        )
+        for j, (o, u) in enumerate(zip(have, u_have, strict=True))
+    ]  # fmt: skip
+    res = ImageResult(gt=list(frame.objects), pred=preds, image_path=fid, frame_id=fid)
+    RTs, scales = _iter_arrays(u_have)
+    ids_ = {
+        "track_inst_ids": np.array([o.inst_id for o in have], dtype=np.int32),
+        "gt_inst_ids": np.array([o.inst_id for o in frame.objects], dtype=np.int32),
+        "track_status": [u.status for u in u_have],
+    }
+    extra = {
+        "pred_RTs_iter": RTs,
+        "pred_scales_iter": scales,
+        **ids_,
+        "track_reinit": np.array([u.reinit for u in u_have], dtype=bool),
+        "track_messages": [u.message or "" for u in u_have],
+    }
+    write_results_pkl(out / results_name(fid), res, extra)
+    return result_to_dict(res, ids_)
+
+
 def track_sequences(
     data: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -181,115 +320,29 @@ def track_sequences(
     iters = refiner.resolve_iters(iters)
     root, seqs = sequences(data)
     rep = TrackRunReport(Path(out), sequences=len(seqs))
-    by_key = None
-    if init is not None:
-        init_frames = read_inits(init)
-        by_key = {frame_key(f.frame_id): f for f in init_frames}
-        in_data = {frame_key(f) for fids in seqs.values() for f in fids}
-        rep.init_not_in_data = [f.frame_id for f in init_frames if frame_key(f.frame_id) not in in_data]
-        if len(rep.init_not_in_data) == len(init_frames):
-            raise ValueError(f"--init {init}: none of its {len(init_frames)} frame(s) is in --data {data}")
+    by_key = _read_track_inits(init, data, seqs, rep)
     prepare_output_dir(rep.out, overwrite)
-
-    written: list[dict[str, Any]] = []  # what each results file holds, for the metrics
-    # bad arguments fail before any work
-    Tracker(refiner, iters, min_points=min_points, max_step=max_step, motion=motion)
-    bar = tqdm(total=sum(map(len, seqs.values())), desc="catre track", unit="frame", disable=not progress)
-    for scene, fids in seqs.items():
-        tracker = Tracker(
-            refiner,
-            iters,
-            min_points=min_points,
-            max_step=max_step,
-            motion=motion,
-        )
-        seen: set[int] = set()
-        started: set[int] = set()
-        for fid in fids:
-            bar.update()
-            frame_no = int(fid.rpartition("/")[2])
-            try:
-                frame = read_frame(root, fid)
-            except (ValueError, FileNotFoundError) as exc:
-                rep.broken[fid] = str(exc)  # the next frame is then not consecutive: re-initialised
-                tqdm.write(f"skipped frame {fid}: {exc}")
-                continue
-            masks = {o.inst_id: frame.mask == o.inst_id for o in frame.objects}
-            cats = {o.inst_id: o.category for o in frame.objects}
-            if by_key is not None:
-                # the file's entries of this frame; the tracker uses them only for objects that
-                # need an init, and reports the others of those as "no_init" (not tracked here)
-                entry = by_key.get(frame_key(fid))
-                objs = entry.objects if entry is not None else []
-                ids, _, notes = assign_gt(objs, frame.objects, exclusive=True, skip_own_masks=False)
-                inits = {g: (o.R, o.t, o.s) for o, g in zip(objs, ids, strict=True) if g is not None}
-                rep.unmatched += [f"{fid}: {n}" for n in notes]
-                rep.unmatched += [
-                    f"{fid}: {o.source} ({o.category}): no labelled {o.category} left"
-                    for o, g in zip(objs, ids, strict=True)
-                    if g is None and o.gt_inst_id is None
-                ]
-            else:
-                # new, lost or non-consecutive objects start again from their (jittered) ground truth
-                inits = {
-                    o.inst_id: (o.R, o.t, o.size)
-                    if jitter == "none"
-                    else jitter_pose(
-                        o.R, o.t, o.size, CAPTRA_JITTER, _jitter_rng(seed, scene, o.inst_id, frame_no)
-                    )
-                    for o in frame.objects
-                    if tracker.needs_init(o.inst_id, frame_no)
-                }  # fmt: skip
-            tic = time.perf_counter()
-            ups = tracker.step(frame_no, frame.depth, frame.intrinsics, masks, cats, inits, frame.depth_scale)
-            rep.seconds += time.perf_counter() - tic
-            rep.frames += 1
-            seen.update(masks)
-            started.update(k for k, u in ups.items() if u.R is not None)
-            rep.no_init_updates += sum(u.status == "no_init" for u in ups.values())
-            have = [o for o in frame.objects if ups[o.inst_id].R is not None]
-            u_have = [ups[o.inst_id] for o in have]
-            rep.updates += len(u_have)
-            rep.reinits += sum(u.reinit for u in u_have)
-            rep.lost += sum(u.status == "lost" for u in u_have)
-            rep.predicted += sum(u.predicted for u in u_have)
-            preds = [
-                ObjectAnnotation(
-                    inst_id=j, category=o.category, class_id=o.class_id, R=u.R, t=u.t, size=u.s,
-                    handle_visible=o.handle_visible, bbox=o.bbox or (0, 0, 0, 0), score=1.0,
-                )
-                for j, (o, u) in enumerate(zip(have, u_have, strict=True))
-            ]  # fmt: skip
-            res = ImageResult(gt=list(frame.objects), pred=preds, image_path=fid, frame_id=fid)
-            RTs, scales = _iter_arrays(u_have)
-            ids_ = {
-                "track_inst_ids": np.array([o.inst_id for o in have], dtype=np.int32),
-                "gt_inst_ids": np.array([o.inst_id for o in frame.objects], dtype=np.int32),
-                "track_status": [u.status for u in u_have],
-            }
-            extra = {
-                "pred_RTs_iter": RTs,
-                "pred_scales_iter": scales,
-                **ids_,
-                "track_reinit": np.array([u.reinit for u in u_have], dtype=bool),
-                "track_messages": [u.message or "" for u in u_have],
-            }
-            write_results_pkl(rep.out / results_name(fid), res, extra)
-            written.append(result_to_dict(res, ids_))  # the same arrays as the file, less the bulk
-            if len(rep.vis) < vis:
-                rep.vis.append(save_annotated(
-                    rep.out / "vis" / (fid.replace("/", "_") + ".png"), frame.color, frame.intrinsics,
-                    gt=[(o.R, o.t, o.size) for o in have], init=[u.init for u in u_have],
-                    refined=[(u.R, u.t, u.s) for u in u_have],
-                ))  # fmt: skip
-        if seen - started:
-            rep.untracked[scene] = sorted(seen - started)
-    bar.close()
+    tracker_args = {"iters": iters, "min_points": min_points, "max_step": max_step, "motion": motion}
+    Tracker(refiner, **tracker_args)  # bad arguments fail before any work
+    run = _TrackRun(refiner, root, by_key, jitter, seed, vis, rep, tracker_args)
+    items = [(scene, fid) for scene, fids in seqs.items() for fid in fids]
+    run_frames(items, lambda item: item[1], run.read, run.use, rep.broken, desc="catre track",
+               unit="frame", progress=progress, before=run.before)  # fmt: skip
+    run.end_scene()
     if not rep.updates:
         return rep
     # the same pairing as `catre eval tracking` on the written files: one implementation
-    rep.metrics = pair_tracking_results(written).evaluate()
-    rep.summary = {
+    rep.metrics = pair_tracking_results(run.written).evaluate()
+    rep.summary = _track_summary(rep, refiner, init, jitter, motion)
+    atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
+    return rep
+
+
+def _track_summary(
+    rep: TrackRunReport, refiner: Refiner, init: str | os.PathLike[str] | None, jitter: str, motion: str
+) -> dict[str, Any]:
+    """What ``tracking_metrics.json`` holds."""
+    return {
         **rep.metrics.summary(),
         "hz": rep.hz,
         "object_updates_per_s": rep.updates_per_s,
@@ -306,5 +359,3 @@ def track_sequences(
         "motion": motion,
         "predicted_updates": rep.predicted,
     }
-    atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
-    return rep
