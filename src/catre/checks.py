@@ -21,6 +21,7 @@ __all__ = [
     "MIN_SIZE",
     "ROTATION_ATOL",
     "as_finite_array",
+    "as_whole_array",
     "check_id",
     "check_model_points",
     "check_points",
@@ -190,20 +191,26 @@ def check_count(value: Any, name: str, minimum: int = 1) -> int:
     return int(value)
 
 
+def as_whole_array(x: Any, name: str) -> np.ndarray:
+    """``x`` (ids: ``(...)`` integers, or floats that are whole numbers such as JSON's ``1.0``) as
+    ``(...)`` int64; a ``ValueError`` naming ``name`` for fractions (never truncated), inf / NaN,
+    bools, strings or values beyond int64."""
+    a = np.asarray(x)
+    whole = a.dtype.kind in "iu" or (
+        a.dtype.kind == "f" and bool(np.all(np.isfinite(a))) and bool(np.all(a == np.round(a)))
+    )
+    if not whole or (a.size and np.abs(a.astype(np.float64)).max() > 2**62):
+        if a.ndim == 0:
+            raise ValueError(f"{name} must be a whole number, got {a.tolist()!r}")
+        raise ValueError(f"{name} must hold whole numbers, got {a.tolist()[:10]} ({a.dtype})")
+    return a.astype(np.int64)
+
+
 def check_id(value: Any, name: str) -> int:
-    """An integer id from a file (JSON ``1`` or ``1.0``), else a ``ValueError`` naming ``name``:
-    a fraction is not truncated, ``1e400`` (inf), a string or a bool is refused."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    if (
-        not ok
-        and isinstance(value, (float, np.floating))
-        and np.isfinite(value)
-        and float(value).is_integer()
-    ):
-        ok = True
-    if not ok or abs(value) > 2**62:
+    """One integer id from a file (JSON ``1`` or ``1.0``): :func:`as_whole_array` of a scalar."""
+    if not np.isscalar(value) and not isinstance(value, np.generic):
         raise ValueError(f"{name} must be a whole number, got {value!r}")
-    return int(value)
+    return int(as_whole_array(value, name))
 
 
 def check_model_points(model_points: Any, B: int, min_points: int = 8, name: str = "prior") -> np.ndarray:

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..checks import as_finite_array, check_rotations
+from ..checks import as_finite_array, as_whole_array, check_rotations
 from ..geometry.symmetry import CATEGORIES
 from .camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
 from .depth import load_depth, read_image
@@ -128,11 +128,11 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
     if missing:
         raise ValueError(f"label file {p} lacks the keys {missing} (has {sorted(raw)})")
     try:
-        ids = _whole(raw["instance_ids"], p, "instance_ids").reshape(-1)
+        ids = as_whole_array(raw["instance_ids"], f"label file {p}: instance_ids").reshape(-1)
         n = len(ids)
         out: dict[str, Any] = {
             "instance_ids": ids,
-            "class_ids": _whole(raw["class_ids"], p, "class_ids").reshape(n),
+            "class_ids": as_whole_array(raw["class_ids"], f"label file {p}: class_ids").reshape(n),
             "rotations": np.asarray(raw["rotations"], dtype=np.float64).reshape(n, 3, 3),
             "translations": np.asarray(raw["translations"], dtype=np.float64).reshape(n, 3),
             "scales": np.asarray(raw["scales"], dtype=np.float64).reshape(n),
@@ -161,17 +161,6 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
     if len(set(ids.tolist())) != n:
         raise ValueError(f"label file {p}: repeated instance_ids {ids.tolist()}")
     return out
-
-
-def _whole(value: Any, path: Path, key: str) -> np.ndarray:
-    """``value`` as int64, refused (naming the file and key) unless it holds whole numbers: a float
-    class id such as 2.7 is not truncated."""
-    a = np.asarray(value)
-    if a.dtype.kind in "iu":
-        return a.astype(np.int64)
-    if a.dtype.kind == "f" and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
-        return a.astype(np.int64)
-    raise ValueError(f"label file {path}: {key} must hold whole numbers, got {a.tolist()[:10]} ({a.dtype})")
 
 
 # ----------------------------------------------------------------------------- intrinsics

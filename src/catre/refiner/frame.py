@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..checks import check_count, check_model_points, check_pose
+from ..checks import as_whole_array, check_count, check_model_points, check_pose
 from ..data.camera import Intrinsics
 from ..data.observation import FailReason, FrameObservation, fit_support_plane, observe_frame
 from ..geometry.boxes import model_box
@@ -349,12 +349,7 @@ class FrameRefiner(abc.ABC):
             if np.shape(instance_ids) != (B,):
                 got = np.shape(instance_ids)
                 raise ValueError(f"instance_ids must hold one id per object ({B}), got shape {got}")
-            ids = np.asarray(instance_ids)
-            whole = ids.dtype.kind in "iu" or (ids.dtype.kind == "f" and bool(np.all(ids == np.round(ids))))
-            if not whole:  # a string or fractional id matches no pixel of the instance image
-                raise ValueError(
-                    f"instance_ids must be whole numbers (the instance image's values), got {ids.tolist()}"
-                )
+            as_whole_array(instance_ids, "instance_ids")  # a string or fraction matches no pixel
         m_shape = np.shape(masks)
         if len(m_shape) == 3 and m_shape[0] != B:
             raise ValueError(f"masks holds {m_shape[0]} masks for {B} objects")

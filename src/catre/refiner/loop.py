@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ..data.observation import sample_points
-from ..geometry.rotations import mean_rotation_torch
+from ..geometry.rotations import geodesic_angle_torch, mean_rotation_torch
 from ..model.catre import Pose
 
 __all__ = ["converged", "draw_clouds", "gate", "run_iterations"]
@@ -101,8 +101,7 @@ def converged(prev: Pose, new: Pose, early_exit: tuple[float, float]) -> torch.T
     turn of less than ``degrees`` and a change of the centre and of the size each of less than
     ``fraction`` of the box diagonal ``|prev.s|``."""
     deg, frac = early_exit
-    cos = ((new.R * prev.R).sum(dim=(1, 2)) - 1) / 2  # tr(new^T prev) = cos of the turn
-    turn = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
+    turn = torch.rad2deg(geodesic_angle_torch(new.R, prev.R))
     diag = torch.linalg.vector_norm(prev.s, dim=1)
     moved = torch.maximum(
         torch.linalg.vector_norm(new.t - prev.t, dim=1), torch.linalg.vector_norm(new.s - prev.s, dim=1)
