@@ -10,7 +10,7 @@ through :func:`~catre.track.motion.object_follows` (its previous points voxel-do
 tracker stores them). Printed per implementation: ms per frame of ``CameraMotion.update``, ms per
 call of ``object_follows`` and of the tracker's per-object ``voxel_downsample`` (each the mean
 over frames of the best of ``--repeats`` passes), the estimate's error against the true camera
-motion (rebuilt from the data set's seed with :mod:`catre.data.synth`'s own camera path), the
+motion (rebuilt from the data set's seed with :mod:`catre.data.sim.synth`'s own camera path), the
 share of trusted estimates and of objects that follow.
 
 ``--baseline DIR``: a directory with another ``motion.py`` and ``registration.py`` (e.g. ``git
@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from catre.data import synth
 from catre.data.camera import Intrinsics
 from catre.data.depth import as_mask, backproject_metres, depth_metres, intrinsics_params
-from catre.data.nocs import read_frame
+from catre.data.formats.nocs import read_frame
+from catre.data.sim import synth
 from catre.geometry.rotations import geodesic_angle
 from catre.pipeline.track import sequences
 

@@ -35,10 +35,10 @@ from typing import Any
 import torch
 
 from catre.bench import cpu_name, matmul_peak
-from catre.data.masks import mask_profile
-from catre.data.perturb import perturb_dataset
-from catre.data.results import read_raw_results
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.formats.results import read_raw_results
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.sim.masks import mask_profile
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.refiner import native_bf16
 

@@ -1,7 +1,7 @@
 """Build the bundled category shape priors ``src/catre/assets/priors/priors.npz``.
 
 One 1024-point prior per category, the mean shape of many procedural instances
-(:func:`catre.data.shapes.make_shape`) and the REAL275 training instances of that category
+(:func:`catre.data.sim.shapes.make_shape`) and the REAL275 training instances of that category
 (``real_train_spd.pkl``; optional). Method (simple on purpose):
 
 1. Every instance is sampled (surface points) and normalised to box side 1 per axis keeping its
@@ -31,7 +31,7 @@ import trimesh
 from scipy import ndimage
 
 from catre.data.priors import fps_prior, normalize_prior
-from catre.data.shapes import load_point_models, make_shape
+from catre.data.sim.shapes import load_point_models, make_shape
 from catre.geometry.symmetry import CATEGORIES
 
 _REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""Fit the detector-like init profiles of ``catre.data.perturb`` to published REAL275 rows.
+"""Fit the detector-like init profiles of ``catre.data.inits.perturb`` to published REAL275 rows.
 
 Usage (the sets used for the shipped parameters)::
 
@@ -19,7 +19,7 @@ the metrics barely see (miss rate, ray factor, score noise, masks, handle flips)
 ``error_spread`` too unless ``--fit-spread`` (used for NOCS, whose 5°2cm needs rotation and
 translation accuracy to go together more than a two-part mixture gives).
 Only the labels are read (no images), and evaluation is cheap, so a fit takes a few minutes.
-Paste the printed ``NoiseProfile(...)`` into ``PROFILES`` in ``src/catre/data/perturb.py``.
+Paste the printed ``NoiseProfile(...)`` into ``PROFILES`` in ``src/catre/data/inits/perturb.py``.
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ from dataclasses import replace
 import numpy as np
 from scipy.optimize import minimize
 
-from catre.data import nocs
-from catre.data.perturb import PROFILES, NoiseProfile, perturb_objects
-from catre.data.results import ImageResult, result_to_dict
+from catre.data.formats import nocs
+from catre.data.formats.results import ImageResult, result_to_dict
+from catre.data.inits.perturb import PROFILES, NoiseProfile, perturb_objects
 from catre.eval.nocs import evaluate_nocs
 
 # (value, weight): DESIGN.md §6 rows (weight 1 on the numbers the profile must hit within 3 points,

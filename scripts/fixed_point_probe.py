@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from catre.data.nocs import list_frames, read_frame
+from catre.data.formats.nocs import list_frames, read_frame
 from catre.eval.pose import rotation_error_deg, translation_error_cm
 from catre.geometry.rotations import axis_angle_to_matrix
 from catre.geometry.symmetry import is_symmetric

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from catre.data.perturb import perturb_bop
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.inits.perturb import perturb_bop
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.model import load_checkpoint, load_pretrained
 from catre.pipeline import evaluate_add, evaluate_bop, make_refiner, refine_bop
 
@@ -117,6 +117,8 @@ def main() -> None:
         if not args.unseen:
             raise SystemExit("--unseen-only needs --unseen CYL_PT BOX_PT")
         runs = runs[:1]
+    cats = _categories(models)
+    by_category = {c: [k for k, v in cats.items() if v == c] for c in sorted(set(cats.values()))}
     results: dict[str, dict] = {}
     for name, method, model, prior, masks, kw in runs:
         res = out / "".join(c if c.isalnum() else "_" for c in name)
@@ -129,13 +131,14 @@ def main() -> None:
             csv = res / "results.csv"
             print(f"{name}: {rep.done} images in {time.perf_counter() - t0:.0f} s")
         add = evaluate_add(csv, split, models, progress=False)
-        row = {"add": add.summary, "per_object_add": {str(k): v for k, v in add.per_object.items()}}
+        row = {"add": add.summary, "per_object_add": {str(k): v for k, v in add.per_object.items()},
+               "per_category_add": {c: add.summary_of(i) for c, i in by_category.items()
+                                    if np.isin(i, add.obj_ids).any()}}  # fmt: skip
         if not args.no_ar and not args.unseen_only:
             row["ar"] = evaluate_bop(csv, split, models, progress=False).summary
         results[name] = row
         print(name, json.dumps({k: round(v, 2) for k, v in add.summary.items()}))
 
-    cats = _categories(models)
     lines = [
         f"Held-out synthetic objects (BOP layout, seed {args.seed}, {args.scenes} scenes x 2 views, "
         f"{int(results[runs[0][0]]['add']['n_gt'])} objects; PoseCNN-like init):",
@@ -153,11 +156,8 @@ def main() -> None:
               "| method | " + " | ".join(sorted(set(cats.values()))) + " |",
               "|---|" + "---|" * len(set(cats.values()))]  # fmt: skip
     for name, r in results.items():
-        cells = []
-        for c in sorted(set(cats.values())):
-            rows = [v for k, v in r["per_object_add"].items() if cats.get(int(k)) == c]
-            n = sum(v["n_gt"] for v in rows)
-            cells.append(f"{sum(v['add_01d'] * v['n_gt'] for v in rows) / n:.1f}" if n else "-")
+        per_cat = r["per_category_add"]
+        cells = [f"{per_cat[c]['add_01d']:.1f}" if c in per_cat else "-" for c in sorted(set(cats.values()))]
         lines.append(f"| {name} | {' | '.join(cells)} |")
 
     if args.unseen:
@@ -172,8 +172,7 @@ def main() -> None:
             model = load_checkpoint(ckpt)[0]
 
             def auc(rep, ids=ids) -> float:
-                rows = [rep.per_object[i] for i in ids if i in rep.per_object]
-                return float(np.sum([v["auc"] * v["n_gt"] for v in rows]) / np.sum([v["n_gt"] for v in rows]))
+                return rep.summary_of(ids)["auc"]
 
             entry = {"init": auc(evaluate_add(init, split, models, progress=False))}
             for gate in gates:

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from catre.data.formats.results import read_raw_results
 from catre.data.priors import load_mean_shapes
-from catre.data.results import read_raw_results
 from catre.eval.plots import evaluate_iterations
 from catre.geometry.symmetry import CATEGORIES
 from catre.model.pretrained import load_weights

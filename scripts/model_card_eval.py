@@ -25,9 +25,9 @@ import json
 import time
 from pathlib import Path
 
-from catre.data.perturb import perturb_dataset
-from catre.data.results import read_raw_results
-from catre.data.synth import generate_dataset
+from catre.data.formats.results import read_raw_results
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.sim.synth import generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
 from catre.model.pretrained import load_weights

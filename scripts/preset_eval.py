@@ -34,11 +34,11 @@ from pathlib import Path
 from typing import Any
 
 from catre.bench import cpu_name
-from catre.data.masks import mask_profile
-from catre.data.perturb import perturb_dataset
-from catre.data.results import read_raw_results
-from catre.data.shapes import load_point_models, point_model_to_shape
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.formats.results import read_raw_results
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.sim.masks import mask_profile
+from catre.data.sim.shapes import load_point_models, point_model_to_shape
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.model.pretrained import load_weights
 from catre.pipeline import make_refiner, refine_dataset

@@ -7,7 +7,7 @@
 The six REAL275 training instances that ``configs/synth_cpu_masks.yaml`` leaves out of training
 (one per category, read from that config) are placed on tables by the scene generator (every
 object one of them), rendered with the depth-sensor model, and given SPD-profile initial poses
-(seed 0) whose detection masks come from a mask profile of :mod:`catre.data.masks`:
+(seed 0) whose detection masks come from a mask profile of :mod:`catre.data.sim.masks`:
 
 - ``maskrcnn``: a good detector (borders +-2 px, leakage onto the table up to 10 %, bleed, flying
   pixels, holes, some truncation);
@@ -32,15 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from catre.data.inits import read_inits
+from catre.data.formats.nocs import read_frame
+from catre.data.formats.results import read_raw_results
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.inits.sources import read_inits
 from catre.data.io import load_pickle
-from catre.data.masks import mask_profile
-from catre.data.nocs import read_frame
-from catre.data.perturb import perturb_dataset
 from catre.data.priors import load_mean_shapes
-from catre.data.results import read_raw_results
-from catre.data.shapes import load_point_models, point_model_to_shape
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.masks import mask_profile
+from catre.data.sim.shapes import load_point_models, point_model_to_shape
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
 from catre.eval.pose import rotation_error_deg, translation_error_cm

@@ -9,9 +9,9 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from catre.data.bop_results import BopEstimate
 from catre.data.camera import Intrinsics
-from catre.data.render import render_scene
+from catre.data.formats.bop_results import BopEstimate
+from catre.data.sim.render import render_scene
 from catre.geometry.rotations import rotation_about_axis
 
 H, W = 120, 160

@@ -87,6 +87,38 @@ def test_metrics_and_data_never_import_the_layers_above(lower: str) -> None:
     assert not hits
 
 
+#: Inside data/: which parts each part may import (its own part always). "base" is data/*.py.
+DATA_ALLOWED: dict[str, set[str]] = {
+    "base": set(),
+    "formats": {"base"},
+    "sim": {"base"},
+    "dataset": {"base", "formats", "sim"},
+    "inits": {"base", "formats", "sim", "dataset"},
+}
+
+
+def _data_part(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) < 3 or parts[2] == "__init__":
+        return "package"
+    if parts[2] == "dataset":
+        return "dataset"
+    return parts[2] if parts[2] in DATA_ALLOWED else "base"
+
+
+def test_data_parts_import_only_the_parts_below() -> None:
+    """ARCHITECTURE.md: the base, then formats and sim, then dataset, then inits; the package's
+    ``__init__`` may re-export any of them."""
+    bad = []
+    for m, t, _, line in _imports():
+        if _area(m) != "data" or _area(t) != "data":
+            continue
+        a, b = _data_part(m), _data_part(t)
+        if a != "package" and a != b and b not in DATA_ALLOWED[a]:
+            bad.append(f"{m}:{line} imports {t} ({a} -> {b})")
+    assert not bad, "\n".join(bad)
+
+
 def test_nothing_but_main_imports_cli() -> None:
     hits = [
         f"{m}: {t}" for m, t, _, _ in _imports() if _area(t) == "cli" and _area(m) not in ("cli", "__main__")

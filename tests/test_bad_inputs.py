@@ -23,10 +23,10 @@ import torch
 from catre import Refiner, Tracker
 from catre.cli.main import main
 from catre.data.depth import load_depth
-from catre.data.inits import read_inits
+from catre.data.formats.results import read_init_json
+from catre.data.inits.sources import read_inits
 from catre.data.priors import load_mean_shapes
-from catre.data.results import read_init_json
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.geometry.symmetry import category_id
 from catre.model.checkpoint import CheckpointError
 

@@ -10,7 +10,7 @@ import pytest
 
 from _bop_helpers import IMAGES, SCENE_ID, K, gt_estimates, make_bop_dataset
 from catre.cli.main import main
-from catre.data.bop_results import BopEstimate, write_bop_results
+from catre.data.formats.bop_results import BopEstimate, write_bop_results
 from catre.eval.bop_protocol import BopObjectModel, BopReport, evaluate_image, match_greedy, valid_gts
 
 
@@ -114,7 +114,7 @@ def test_eval_bop_cli_targets(bop: tuple[Path, Path], tmp_path: Path) -> None:
 
 def test_eval_bop_symmetries_match_the_raw_models_info(tmp_path):
     """`catre eval bop` takes the symmetries from the validated info: same transforms as the file's."""
-    from catre.data.bop import load_models_info
+    from catre.data.formats.bop import load_models_info
     from catre.eval.bop import symmetry_transformations, symmetry_transforms
 
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])

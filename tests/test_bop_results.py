@@ -1,4 +1,4 @@
-"""BOP19 results CSV and targets files (catre.data.bop_results)."""
+"""BOP19 results CSV and targets files (catre.data.formats.bop_results)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from catre.data.bop_results import (
+from catre.data.formats.bop_results import (
     BOP_CSV_HEADER,
     BopEstimate,
     group_by_image,

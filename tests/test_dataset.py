@@ -10,9 +10,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from _reader_helpers import default_objects, make_bop, make_nocs_frame
-from catre.data.bop import load_models_info
 from catre.data.dataset import BopFrames, InitNoise, NocsFrames, ObjectSampleDataset, collate
-from catre.data.nocs import read_frame
+from catre.data.formats.bop import load_models_info
+from catre.data.formats.nocs import read_frame
 
 
 @pytest.fixture

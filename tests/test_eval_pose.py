@@ -20,6 +20,7 @@ from catre.eval.bop import (
 from catre.eval.pose import (
     add,
     add_accuracy,
+    add_summary,
     adds,
     auc_add,
     pose_accuracy,
@@ -87,6 +88,20 @@ def test_add_accuracy_and_auc_on_known_errors():
     assert auc_add(np.full(10, 0.03), steps=100001) == pytest.approx(0.7, abs=1e-4)
     with pytest.raises(ValueError):
         auc_add([])
+
+
+def test_add_summary_pools_groups_as_their_gt_weighted_mean():
+    rng = np.random.default_rng(3)
+    err = np.concatenate([rng.uniform(0, 40, 7), [np.inf], rng.uniform(0, 200, 5)])
+    dia = np.concatenate([np.full(8, 120.0), np.full(5, 300.0)])
+    whole, a, b = add_summary(err, dia), add_summary(err[:8], dia[:8]), add_summary(err[8:], dia[8:])
+    assert whole["n_gt"] == 13 and whole["n_missing"] == 1 and a["n_missing"] == 1
+    for key in ("add_01d", "auc"):
+        assert whole[key] == pytest.approx((a[key] * 8 + b[key] * 5) / 13)
+    assert a["median_mm"] == pytest.approx(np.median(err[:7]))
+    assert np.isnan(add_summary([np.inf], [100.0])["median_mm"])
+    with pytest.raises(ValueError, match="diameters_mm"):
+        add_summary(err, dia[:3])
 
 
 def test_pose_accuracy_counts_objects_within_both_thresholds():

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import catre
-from catre.data.masks import MaskNoise, corrupt_mask
 from catre.data.priors import bundled_prior
-from catre.data.synth import SynthConfig, make_scene, render_frame
+from catre.data.sim.masks import MaskNoise, corrupt_mask
+from catre.data.sim.synth import SynthConfig, make_scene, render_frame
 from catre.geometry.fit import fit_score
 from catre.geometry.rotations import axis_angle_to_matrix
 from catre.model.pretrained import load_pretrained

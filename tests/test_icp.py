@@ -12,11 +12,11 @@ import pytest
 from _refine_helpers import identity_model
 from catre.baselines import IcpRefiner, NoRefiner, icp_refine, require_open3d
 from catre.cli.main import main
-from catre.data.nocs import load_pickle
-from catre.data.perturb import perturb_dataset
+from catre.data.formats.nocs import load_pickle
+from catre.data.formats.results import read_init_json, read_results_dir
+from catre.data.inits.perturb import perturb_dataset
 from catre.data.priors import bundled_prior
-from catre.data.results import read_init_json, read_results_dir
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.geometry.rotations import axis_angle_to_matrix, geodesic_angle, random_rotation
 from catre.model import build_model
 from catre.pipeline import make_refiner, refine_dataset, refine_inits
@@ -161,8 +161,8 @@ def test_baseline_icp_on_synthetic_frames(data: Path, tmp_path: Path) -> None:
 def test_icp_and_catre_see_identical_inputs(data: Path, tmp_path: Path) -> None:
     """The baseline gets CATRE's masks, sampled points and seeds, object by object."""
     pytest.importorskip("open3d")
-    from catre.data import nocs
-    from catre.data.inits import read_inits
+    from catre.data.formats import nocs
+    from catre.data.inits.sources import read_inits
 
     init = tmp_path / "init"
     perturb_dataset(data, "spd", init, seed=0, progress=False)

@@ -1,4 +1,4 @@
-"""catre.data.inits: every init source as one record, and the one mask rule."""
+"""catre.data.inits.sources: every init source as one record, and the one mask rule."""
 
 from __future__ import annotations
 
@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 
 import catre
-from catre.data.inits import (
+from catre.data.formats.nocs import read_frame
+from catre.data.formats.results import read_init_json
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.inits.sources import (
     InitFrame,
     InitObject,
     assign_gt,
@@ -18,10 +21,7 @@ from catre.data.inits import (
     read_inits,
     results_name,
 )
-from catre.data.nocs import read_frame
-from catre.data.perturb import perturb_dataset
-from catre.data.results import read_init_json
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.data.types import ObjectAnnotation
 
 

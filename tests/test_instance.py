@@ -13,10 +13,10 @@ import torch
 from _refine_helpers import identity_model
 from catre import Refiner, build_model
 from catre.cli.main import main
-from catre.data.bop import load_bop_model, load_models_info, read_bop_frame, read_bop_scene
-from catre.data.bop_results import read_bop_results
 from catre.data.dataset import ObjectSampleDataset, collate
-from catre.data.synth import SynthConfig, generate_dataset, make_scene
+from catre.data.formats.bop import load_bop_model, load_models_info, read_bop_frame, read_bop_scene
+from catre.data.formats.bop_results import read_bop_results
+from catre.data.sim.synth import SynthConfig, generate_dataset, make_scene
 from catre.geometry.rotations import perturb_rotation, random_rotation
 from catre.geometry.symmetry import y_symmetry_rotations
 from catre.model.checkpoint import save_checkpoint, transfer_weights
@@ -208,7 +208,7 @@ def test_icp_instance_level_recovers_a_small_offset() -> None:
 # ----------------------------------------------------------------------------- training samples
 def test_dataset_instance_items(tmp_path: Path) -> None:
     from catre.data.dataset import NocsFrames
-    from catre.data.nocs import read_instance_models
+    from catre.data.formats.nocs import read_instance_models
 
     generate_dataset(tmp_path, 2, seed=3, config=SynthConfig(min_objects=3, max_objects=3), progress=False)
     models = read_instance_models(tmp_path)
@@ -276,7 +276,7 @@ def test_bop_synth_reads_back_with_identical_poses(bop_synth: Path) -> None:
         gt = json.loads((sc.scene_dir / "scene_gt.json").read_text())
         assert sorted(gt) == ["0", "1"]
         for im in (0, 1):
-            from catre.data.synth import render_frame
+            from catre.data.sim.synth import render_frame
 
             lab = render_frame(scene, im, 4, cfg).label
             f = read_bop_frame(sc, im, infos)
@@ -349,6 +349,11 @@ def test_perturb_refine_and_eval_bop_instance_level(bop_synth: Path, tmp_path: P
     assert gt_rep.summary["add_01d"] == 100.0 and gt_rep.summary["median_mm"] < 1e-6
     init_rep = evaluate_add(init, split, models, progress=False)
     assert init_rep.summary["add_01d"] < 100.0 and init_rep.summary["n_missing"] == 0
+    ids = sorted(init_rep.per_object)
+    assert init_rep.summary_of(ids) == pytest.approx(init_rep.summary)
+    assert init_rep.summary_of(ids[:1]) == pytest.approx(init_rep.per_object[ids[0]])
+    with pytest.raises(ValueError, match="obj_ids"):
+        init_rep.summary_of([max(ids) + 1])
     assert main(["eval", "bop", str(init), "--data", str(split), "--models", str(models), "--add", "--no-ar",
                  "--json", str(tmp_path / "add.json"), "--no-progress"]) == 0  # fmt: skip
     got = json.loads((tmp_path / "add.json").read_text())["add"]
@@ -356,8 +361,8 @@ def test_perturb_refine_and_eval_bop_instance_level(bop_synth: Path, tmp_path: P
 
 
 def _gt_csv(split: Path, path: Path) -> Path:
-    from catre.data.bop import list_bop_frames, read_bop_gt
-    from catre.data.bop_results import BopEstimate, write_bop_results
+    from catre.data.formats.bop import list_bop_frames, read_bop_gt
+    from catre.data.formats.bop_results import BopEstimate, write_bop_results
 
     ests = []
     for sd, im in list_bop_frames(split):

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from catre.data.perturb import perturb_dataset
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.inits.perturb import perturb_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 
 
 @pytest.fixture(scope="module")

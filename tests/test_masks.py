@@ -1,4 +1,4 @@
-"""catre.data.masks: detector-like masks whose statistics follow their parameters."""
+"""catre.data.sim.masks: detector-like masks whose statistics follow their parameters."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from catre.data.masks import MASK_PROFILES, MaskNoise, corrupt_depth, corrupt_mask, mask_profile
-from catre.data.synth import SynthConfig, make_scene, render_frame
+from catre.data.sim.masks import MASK_PROFILES, MaskNoise, corrupt_depth, corrupt_mask, mask_profile
+from catre.data.sim.synth import SynthConfig, make_scene, render_frame
 
 
 @pytest.fixture(scope="module")

@@ -121,7 +121,7 @@ def test_the_command_line_spells_the_library_names_and_parses_without_torch() ->
 
     from catre.baselines.icp import ICP_DIRECTIONS, ICP_METHODS
     from catre.cli import common, perturb
-    from catre.data.perturb import BOP_PROFILES, PROFILE_NAMES
+    from catre.data.inits.perturb import BOP_PROFILES, PROFILE_NAMES
 
     assert common.PRESET_NAMES == tuple(PRESETS)
     assert (common.ICP_METHODS, common.ICP_DIRECTIONS) == (ICP_METHODS, ICP_DIRECTIONS)

@@ -1,4 +1,4 @@
-"""catre.data.perturb / ``catre perturb``: init poses from ground truth."""
+"""catre.data.inits.perturb / ``catre perturb``: init poses from ground truth."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from catre.cli.main import main
-from catre.data import nocs
-from catre.data.perturb import (
+from catre.data.formats import nocs
+from catre.data.formats.results import read_init_json, read_results_dir
+from catre.data.inits.perturb import (
     PROFILES,
     NoiseProfile,
     perturb_dataset,
@@ -19,8 +20,7 @@ from catre.data.perturb import (
     perturb_objects,
     profile_by_name,
 )
-from catre.data.results import read_init_json, read_results_dir
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.data.types import ObjectAnnotation
 from catre.geometry.rotations import geodesic_angle, random_rotation
 

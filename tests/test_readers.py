@@ -14,7 +14,9 @@ from pycocotools import mask as mask_utils
 from scipy.spatial.transform import Rotation
 
 from _reader_helpers import default_objects, make_bop, make_nocs_frame, seeded_rotation
-from catre.data.bop import (
+from catre.data.camera import CAMERA25, REAL275, Intrinsics
+from catre.data.depth import backproject
+from catre.data.formats.bop import (
     load_bop_mesh,
     load_bop_model,
     load_bop_prior_source,
@@ -22,9 +24,7 @@ from catre.data.bop import (
     read_bop_frame,
     read_bop_scene,
 )
-from catre.data.camera import CAMERA25, REAL275, Intrinsics
-from catre.data.depth import backproject
-from catre.data.nocs import (
+from catre.data.formats.nocs import (
     default_intrinsics,
     list_frames,
     read_annotations,
@@ -32,7 +32,7 @@ from catre.data.nocs import (
     read_label,
     read_mask,
 )
-from catre.data.results import (
+from catre.data.formats.results import (
     ImageResult,
     decode_rle,
     encode_rle,

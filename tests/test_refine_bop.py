@@ -11,7 +11,7 @@ import pytest
 from _bop_helpers import IMAGES, SCENE_ID, gt_estimates, make_bop_dataset
 from _refine_helpers import identity_model
 from catre.cli.main import main
-from catre.data.bop import (
+from catre.data.formats.bop import (
     bop_instance_prior,
     box_to_model_translation,
     load_bop_mesh,
@@ -20,8 +20,8 @@ from catre.data.bop import (
     read_bop_frame,
     read_bop_scene,
 )
-from catre.data.bop_results import BopEstimate, read_bop_results, write_bop_results
-from catre.data.inits import InitObject, assign_gt
+from catre.data.formats.bop_results import BopEstimate, read_bop_results, write_bop_results
+from catre.data.inits.sources import InitObject, assign_gt
 from catre.geometry.rotations import perturb_rotation, random_rotation
 from catre.model.checkpoint import save_checkpoint
 from catre.pipeline import parse_categories

@@ -15,8 +15,8 @@ from PIL import Image
 import catre
 from _refine_helpers import identity_model
 from catre.cli.main import main
-from catre.data.nocs import list_frames, load_pickle, read_frame
-from catre.data.results import (
+from catre.data.formats.nocs import list_frames, load_pickle, read_frame
+from catre.data.formats.results import (
     ImageResult,
     read_init_json,
     read_results_dir,
@@ -24,7 +24,7 @@ from catre.data.results import (
     write_init_json,
     write_results_pkl,
 )
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.data.types import ObjectAnnotation
 from catre.eval.nocs import evaluate_nocs
 from catre.geometry.rotations import perturb_rotation

@@ -53,9 +53,9 @@ from typing import Any
 import pytest
 
 from catre import CATRE
-from catre.data.perturb import perturb_bop, perturb_dataset
-from catre.data.results import read_raw_results
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.formats.results import read_raw_results
+from catre.data.inits.perturb import perturb_bop, perturb_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.model.pretrained import get_entry, load_pretrained
 from catre.pipeline import evaluate_add, make_refiner, refine_bop, refine_dataset

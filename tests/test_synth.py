@@ -15,9 +15,9 @@ from PIL import Image
 
 from catre.data.camera import CAMERA25, REAL275, Intrinsics
 from catre.data.depth import backproject
-from catre.data.nocs import list_frames
-from catre.data.render import apply_depth_noise, render_scene
-from catre.data.shapes import (
+from catre.data.formats.nocs import list_frames
+from catre.data.sim.render import apply_depth_noise, render_scene
+from catre.data.sim.shapes import (
     REAL275_SIZE_STATS,
     load_point_models,
     load_user_model,
@@ -25,7 +25,7 @@ from catre.data.shapes import (
     point_model_to_shape,
     size_statistics,
 )
-from catre.data.synth import SynthConfig, generate_dataset, make_scene, render_frame
+from catre.data.sim.synth import SynthConfig, generate_dataset, make_scene, render_frame
 from catre.geometry.symmetry import CATEGORIES
 
 SMALL = Intrinsics(300.0, 310.0, 79.3, 61.7, width=160, height=120)
@@ -346,7 +346,7 @@ def test_real275_default() -> None:
     ],
 )
 def test_handle_fraction_follows_the_view(columns: tuple, expect_visible: bool) -> None:
-    from catre.data.synth import SceneObject, _handle_fraction
+    from catre.data.sim.synth import SceneObject, _handle_fraction
 
     shape = make_shape("mug", np.random.default_rng(2))
     handle = shape.mesh.submesh([np.flatnonzero(shape.part_faces("handle"))], append=True)
@@ -359,8 +359,8 @@ def test_handle_fraction_follows_the_view(columns: tuple, expect_visible: bool) 
 
 def test_reader_returns_what_synth_wrote(tmp_path: Path) -> None:
     """The NOCS reader recovers the rendered frame's objects, poses, sizes and depth exactly."""
-    from catre.data.nocs import read_frame
-    from catre.data.synth import write_frame
+    from catre.data.formats.nocs import read_frame
+    from catre.data.sim.synth import write_frame
 
     cfg = SynthConfig(min_objects=3, max_objects=4)
     scene = make_scene(11, 1, cfg)

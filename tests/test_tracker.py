@@ -14,16 +14,16 @@ import pytest
 import catre
 from _refine_helpers import identity_model, turning_model
 from catre.cli.main import main
-from catre.data.inits import match_nearest, read_inits
-from catre.data.nocs import list_frames, read_frame
-from catre.data.results import (
+from catre.data.formats.nocs import list_frames, read_frame
+from catre.data.formats.results import (
     ImageResult,
     read_raw_results,
     read_results_pkl,
     write_init_json,
     write_results_pkl,
 )
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.inits.sources import match_nearest, read_inits
+from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.tracking import pair_tracking_results
 from catre.geometry.rotations import geodesic_angle
 from catre.model.checkpoint import save_checkpoint

@@ -138,7 +138,7 @@ def test_depth_augmentation_touches_the_mask_box_only():
 # ----------------------------------------------------------------------------- end to end
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory) -> Path:
-    from catre.data.synth import SynthConfig, generate_dataset
+    from catre.data.sim.synth import SynthConfig, generate_dataset
 
     root = tmp_path_factory.mktemp("train_data")
     generate_dataset(

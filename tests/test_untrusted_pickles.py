@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from catre.cli.main import main
+from catre.data.inits.perturb import perturb_dataset
 from catre.data.io import load_pickle
-from catre.data.perturb import perturb_dataset
 from catre.data.priors import load_mean_shapes
-from catre.data.synth import SynthConfig, generate_dataset
+from catre.data.sim.synth import SynthConfig, generate_dataset
 
 
 class _Payload:

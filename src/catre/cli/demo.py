@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         f"{ref.model.num_parameters():,} parameters, {len(out.history)} iterations, {ref.precision}, "
         f"{torch.get_num_threads()} threads"
     )
-    print("initial poses: ground truth perturbed with the SPD error profile (catre.data.perturb)")
+    print("initial poses: ground truth perturbed with the SPD error profile (catre.data.inits.perturb)")
     errs = (rep.rot_err, rep.trans_err, rep.iou)
     cols = ("rot err (deg)", "trans err (cm)", "3D IoU (%)")
     head = f"{'#':>2} {'category':<8} " + " ".join(f"{c:>16}" for c in cols) + f" {'fit (%)':>7}"

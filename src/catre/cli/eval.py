@@ -80,9 +80,9 @@ def _json_ready(x: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from catre.data.inits import missing_results
+    from catre.data.formats.results import read_raw_results as load_raw_results
+    from catre.data.inits.sources import missing_results
     from catre.data.io import atomic_write_text
-    from catre.data.results import read_raw_results as load_raw_results
     from catre.eval.nocs import evaluate_nocs
     from catre.eval.plots import ITER_RTS_KEY, evaluate_curves, iteration_table, plot_ap_curves
     from catre.eval.report import summaries_table
@@ -139,8 +139,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_tracking(args: argparse.Namespace) -> int:
     """``catre eval tracking``: pair, evaluate, print the table, write JSON / markdown."""
+    from catre.data.formats.results import read_raw_results as load_raw_results
     from catre.data.io import atomic_write_text
-    from catre.data.results import read_raw_results as load_raw_results
     from catre.eval.tracking import pair_tracking_results, tracking_table
 
     pairs = pair_tracking_results(load_raw_results(args.results))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-#: catre.data.perturb's profile names, spelled out so that parsing arguments imports no torch
+#: catre.data.inits.perturb's profile names, spelled out so that parsing arguments imports no torch
 #: (tests/test_options.py checks that they agree)
 PROFILE_NAMES: tuple[str, ...] = ("gt-noise", "nocs", "spd", "dualposenet")
 BOP_PROFILES: tuple[str, ...] = ("posecnn",)
@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         choices=("profile", "clean", "maskrcnn", "harsh"),
         default="profile",
         help="detection masks: the profile's dilation/erosion (default), or a detector-like mask model "
-        "(catre.data.masks: leakage onto the support plane, bleed, truncation)",
+        "(catre.data.sim.masks: leakage onto the support plane, bleed, truncation)",
     )
     p.add_argument(
         "--leak", type=float, default=None, help="with --masks: fix the background leakage at this fraction"
@@ -62,8 +62,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from catre.data.masks import mask_profile
-    from catre.data.perturb import BOP_PROFILES, perturb_bop, perturb_dataset
+    from catre.data.inits.perturb import BOP_PROFILES, perturb_bop, perturb_dataset
+    from catre.data.sim.masks import mask_profile
 
     if (args.format == "bop") != (args.profile in BOP_PROFILES):
         need = "bop" if args.profile in BOP_PROFILES else "results or json"

@@ -69,7 +69,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _user_models(args: argparse.Namespace) -> tuple:
-    from catre.data.shapes import load_point_models, load_user_model, point_model_to_shape
+    from catre.data.sim.shapes import load_point_models, load_user_model, point_model_to_shape
 
     models = []
     for path in args.models:
@@ -84,7 +84,7 @@ def _user_models(args: argparse.Namespace) -> tuple:
 
 def run(args: argparse.Namespace) -> int:
     from catre.data.camera import NAMED_INTRINSICS
-    from catre.data.synth import SynthConfig, generate_dataset
+    from catre.data.sim.synth import SynthConfig, generate_dataset
 
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.frames < 1 or args.scenes < 1 or args.workers < 1:
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.moving_objects and not args.sequence:
         raise ValueError("--moving-objects needs --sequence")
     if args.format == "bop":
-        from catre.data.masks import mask_profile
+        from catre.data.sim.masks import mask_profile
 
         mask_profile(args.mask_profile)  # an unknown profile fails before any rendering
     workers = min(args.workers, os.cpu_count() or 1, args.scenes * args.frames)

@@ -1,6 +1,6 @@
 # Stage 5 of the shipped model (issue: real detector masks). Fine-tunes the stage-4 release on
 # scenes without six held-out REAL275 training instances (one per category; they form the
-# real-shape test, docs/experiments/real_shapes.md), observed through detector-like masks (catre.data.masks:
+# real-shape test, docs/experiments/real_shapes.md), observed through detector-like masks (catre.data.sim.masks:
 # leakage onto the support plane, bleed at occlusion borders, flying pixels, holes, truncation)
 # and with realistic relative size errors (5-20 %), so that the TS-Head sees sizes worth correcting.
 model:

@@ -1,4 +1,9 @@
-"""catre.data: cameras, depth to points, observed-point sampling, shape priors, dataset readers.
+"""catre.data: every input of the refiner.
+
+Here: cameras, depth to points, observed-point sampling, shape priors, the shared records
+(``types``), file I/O (``io``) and the training dataset. Subpackages: ``formats`` (the NOCS, BOP
+and results readers and writers), ``inits`` (init sources and init profiles), ``sim`` (the
+synthetic-scene generator).
 
 Re-exports use the explicit ``name as name`` form so each module adds its own block without a
 shared ``__all__`` list to merge.
@@ -11,8 +16,13 @@ from .dataset import ObjectSampleDataset as ObjectSampleDataset
 from .depth import backproject as backproject
 from .depth import backproject_pixels as backproject_pixels
 from .depth import load_depth as load_depth
-from .nocs import list_frames as list_frames
-from .nocs import read_frame as read_frame
+from .formats.nocs import list_frames as list_frames
+from .formats.nocs import read_frame as read_frame
+from .formats.results import ImageResult as ImageResult
+from .formats.results import read_init_json as read_init_json
+from .formats.results import read_results_dir as read_results_dir
+from .formats.results import read_results_pkl as read_results_pkl
+from .formats.results import write_results_pkl as write_results_pkl
 from .observation import FailReason as FailReason
 from .observation import FrameObservation as FrameObservation
 from .observation import ObservationError as ObservationError
@@ -29,10 +39,5 @@ from .priors import fps_prior as fps_prior
 from .priors import load_mean_shapes as load_mean_shapes
 from .priors import normalize_prior as normalize_prior
 from .priors import resolve_prior as resolve_prior
-from .results import ImageResult as ImageResult
-from .results import read_init_json as read_init_json
-from .results import read_results_dir as read_results_dir
-from .results import read_results_pkl as read_results_pkl
-from .results import write_results_pkl as write_results_pkl
 from .types import Frame as Frame
 from .types import ObjectAnnotation as ObjectAnnotation

@@ -27,12 +27,19 @@ from torch.utils.data import Dataset, default_collate
 from ..geometry.boxes import model_box
 from ..geometry.rotations import axis_angle_to_matrix, perturb_rotation
 from ..geometry.symmetry import CATEGORIES, is_symmetric, y_symmetry_rotations
-from .bop import BopModelInfo, BopScene, list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from .camera import Intrinsics
-from .masks import MaskNoise, corrupt_depth, corrupt_mask, mask_profile
-from .nocs import list_frames, read_annotations, read_frame
+from .formats.bop import (
+    BopModelInfo,
+    BopScene,
+    list_bop_frames,
+    load_models_info,
+    read_bop_frame,
+    read_bop_scene,
+)
+from .formats.nocs import list_frames, read_annotations, read_frame
 from .observation import observe_object
 from .priors import axes_prior, box_prior, instance_prior, load_mean_shapes, resolve_prior
+from .sim.masks import MaskNoise, corrupt_depth, corrupt_mask, mask_profile
 from .types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -81,7 +88,7 @@ class MemoryFrames:
 
 
 class NocsFrames:
-    """A :class:`FrameSource` over a REAL275 / CAMERA25 root (see :mod:`catre.data.nocs`)."""
+    """A :class:`FrameSource` over a REAL275 / CAMERA25 root (see :mod:`catre.data.formats.nocs`)."""
 
     def __init__(
         self,
@@ -228,7 +235,7 @@ class ObjectSampleDataset(Dataset):
             ``"axes"`` (4 axis points), a dict ``category -> (M, 3)`` points (box side 1), or
             ``"instance"``: each object's own model (``instance_models``), the instance level.
         instance_models: for ``prior="instance"``, ``{model_name: (M, 3)}`` model points in metres
-            in the frame of the annotations' poses (:func:`catre.data.nocs.read_instance_models`).
+            in the frame of the annotations' poses (:func:`catre.data.formats.nocs.read_instance_models`).
         instance_prior: ``"fps"`` (``n_prior`` farthest model points) or ``"box"`` (the 8 corners
             of the model's tight box).
         include_categories: keep only the objects of these categories (None: all).
@@ -244,8 +251,8 @@ class ObjectSampleDataset(Dataset):
             ``num_workers > 0`` each worker process counts its own failures).
         depth_augment: training-time depth augmentation ``(depth (H, W) float32 metres,
             mask (H, W) bool, rng) -> depth`` applied before back-projection (DESIGN.md §5).
-        mask_noise: detector-like masks (:mod:`catre.data.masks`): a profile (name or
-            :class:`~catre.data.masks.MaskNoise`) or ``{profile: weight}``, one drawn per sample;
+        mask_noise: detector-like masks (:mod:`catre.data.sim.masks`): a profile (name or
+            :class:`~catre.data.sim.masks.MaskNoise`) or ``{profile: weight}``, one drawn per sample;
             the sample is then observed through the corrupted mask and depth. None: exact masks.
 
     Item keys: ``points (n_obs, 3) float32`` camera frame, ``prior (n_prior, 3) float32`` object

@@ -1,7 +1,7 @@
 """Plain data records shared by every reader: one object annotation, one frame, a read report.
 
-These hold data only (no format parsing, no maths) so that the readers in ``nocs.py``,
-``bop.py``, ``results.py`` and the training ``dataset.py`` all speak the same types.
+These hold data only (no format parsing, no maths) so that the readers in ``formats/``
+(NOCS, BOP, results files) and the training ``dataset.py`` all speak the same types.
 
 Pose convention (docs/CONVENTIONS.md): ``x_cam = R @ (size * p) + t`` for ``p`` in the object's
 normalised box (side 1 on every axis, centred at the origin); ``size`` is the three absolute box

@@ -19,7 +19,7 @@ Symmetries: ``symmetries_discrete`` (flattened 4x4, translation in model units) 
 ``symmetries_continuous`` (``axis``, ``offset``) discretised so that a surface point at the
 diameter's distance from the axis moves by at most ``max_sym_disc_step`` x diameter
 (``ceil(pi / step)`` rotations over the full turn, identity included, as in the current toolkit).
-Rendering is catre's embree ray caster (:func:`catre.data.render.render_scene`). Matching
+Rendering is catre's embree ray caster (:func:`catre.data.sim.render.render_scene`). Matching
 estimates to gt instances and averaging over a data set: :mod:`catre.eval.bop_protocol`.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 import trimesh
 
 from ..data.camera import Intrinsics
-from ..data.render import render_scene
+from ..data.sim.render import render_scene
 from ..geometry.symmetry import symmetry_transforms
 from ..geometry.transforms import compose_rt, object_to_camera
 

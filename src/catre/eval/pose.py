@@ -6,6 +6,7 @@ Lengths are in whatever unit the inputs use (metres in catre; the BOP files use 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "PoseErrors",
     "add",
     "add_accuracy",
+    "add_summary",
     "adds",
     "auc_add",
     "pose_accuracy",
@@ -141,6 +143,35 @@ def add_accuracy(errors: np.ndarray, diameter: float | np.ndarray, frac: float =
     if np.any(d <= 0) or not np.all(np.isfinite(d)):
         raise ValueError(f"diameter must be positive and finite, got {diameter!r}")
     return float(np.mean(np.nan_to_num(e, nan=np.inf) < frac * d))
+
+
+def add_summary(
+    errors_mm: np.ndarray, diameters_mm: np.ndarray, auc_max_mm: float = 100.0
+) -> dict[str, float]:
+    """The instance-level figures of a set of gt instances, pooled over all of them.
+
+    Args:
+        errors_mm: (N,) ADD(-S) errors in mm; inf / NaN for a gt without an estimate.
+        diameters_mm: (N,) each gt's model diameter in mm.
+        auc_max_mm: the AUC curve's end (10 cm, as in YCB-V).
+
+    Returns:
+        ``add_01d`` (% below 0.1 x diameter), ``auc`` (% area, :func:`auc_add`), ``median_mm``
+        (over the gts with an estimate; NaN if none), ``n_gt`` and ``n_missing``. Pooling the
+        errors of several groups gives the same figures as weighting each group's by its ``n_gt``.
+    """
+    err = np.asarray(errors_mm, dtype=np.float64).reshape(-1)
+    dia = np.asarray(diameters_mm, dtype=np.float64).reshape(-1)
+    if err.shape != dia.shape:
+        raise ValueError(f"errors_mm {err.shape} and diameters_mm {dia.shape} must have one entry per gt")
+    found = np.isfinite(err)
+    return {
+        "add_01d": 100.0 * add_accuracy(err, dia, 0.1),
+        "auc": 100.0 * auc_add(err, max_threshold=auc_max_mm),
+        "median_mm": float(np.median(err[found])) if found.any() else math.nan,
+        "n_gt": float(err.size),
+        "n_missing": float(np.sum(~found)),
+    }
 
 
 def auc_add(errors: np.ndarray, max_threshold: float = 0.10, steps: int | None = None) -> float:

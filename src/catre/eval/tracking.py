@@ -22,9 +22,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..data.inits import match_nearest
+from ..data.formats.results import ImageResult, result_from_dict
+from ..data.inits.sources import match_nearest
 from ..data.io import natural_key
-from ..data.results import ImageResult, result_from_dict
 from ..geometry.boxes import aabb_iou_3d, transform_box
 from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric, y_symmetry_rotations
 from .pose import rotation_error_deg, translation_error_cm
@@ -225,8 +225,8 @@ def pair_tracking_results(results: Iterable[Mapping[str, Any] | Any]) -> Trackin
 
     Args:
         results: results dicts (``results_*.pkl`` contents, e.g. from
-            :func:`catre.data.results.read_raw_results`) or
-            :class:`~catre.data.results.ImageResult` objects. Rows are ordered by frame id
+            :func:`catre.data.formats.results.read_raw_results`) or
+            :class:`~catre.data.formats.results.ImageResult` objects. Rows are ordered by frame id
             (natural order), then prediction index, whatever the input order, so the means are
             bit-identical however the files were listed.
 

@@ -6,11 +6,11 @@ directory (``models_info.json``, ``obj_{id:06d}.ply``), ``init`` a BOP19 CSV. Pe
 rows, all objects are refined in one batch:
 
 - each init row takes the visible gt mask (``mask_visib``) of an instance of its ``obj_id`` by the
-  rule of :mod:`catre.data.inits` (a row has no 2D box, so: the instance with the nearest box
+  rule of :mod:`catre.data.inits.sources` (a row has no 2D box, so: the instance with the nearest box
   centre; several rows may pick the same instance). A row without such a mask is not refined
   and is reported;
 - the init moves from the model origin to the box centre with the model's box from
-  ``models_info`` as its size (:func:`catre.data.inits.read_bop_inits`), and the refined pose
+  ``models_info`` as its size (:func:`catre.data.inits.sources.read_bop_inits`), and the refined pose
   moves back (the refined size is not part of a BOP pose; it is kept in ``refine_info.json``);
 - the prior is the object's own model (``prior="instance"``: points on its surface, normalised
   into the unit box by the model box) or a bundled category prior (``prior="category"``, naming
@@ -38,7 +38,7 @@ import json
 import math
 import os
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -47,7 +47,8 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from ..data.bop import (
+from ..data.depth import load_depth
+from ..data.formats.bop import (
     bop_instance_prior,
     box_to_model_translation,
     list_bop_frames,
@@ -59,20 +60,19 @@ from ..data.bop import (
     read_bop_gt,
     read_bop_scene,
 )
-from ..data.bop_results import (
+from ..data.formats.bop_results import (
     BopEstimate,
     group_by_image,
     read_bop_results,
     read_bop_targets,
     write_bop_results,
 )
-from ..data.depth import load_depth
-from ..data.inits import InitFrame, prepare_output_dir, read_bop_inits
+from ..data.inits.sources import InitFrame, prepare_output_dir, read_bop_inits
 from ..data.io import atomic_write_text
 from ..data.types import ReadReport
 from ..eval.bop import symmetry_transforms
 from ..eval.bop_protocol import BOP_ERRORS, BopObjectModel, BopReport, evaluate_image
-from ..eval.pose import add, add_accuracy, adds, auc_add
+from ..eval.pose import add, add_summary, adds
 from ..geometry.symmetry import CATEGORIES
 from ..refiner import FrameRefiner, Refiner
 from ..viz.draw import save_annotated
@@ -513,11 +513,26 @@ class AddReport:
             ``n_missing`` (gts without an estimate: failures in the recall and the AUC).
         per_object: the same per obj_id.
         errors: ``(n_gt,)`` ADD(-S) error of every gt in mm (inf where no estimate).
+        obj_ids: ``(n_gt,)`` each gt's obj_id.
+        diameters: ``(n_gt,)`` each gt's model diameter in mm.
     """
 
     summary: dict[str, float]
     per_object: dict[int, dict[str, float]]
     errors: np.ndarray
+    obj_ids: np.ndarray
+    diameters: np.ndarray
+
+    def summary_of(self, obj_ids: Iterable[int]) -> dict[str, float]:
+        """The summary pooled over the gts of ``obj_ids`` (a category, an unseen group).
+
+        Raises:
+            ValueError: no gt of ``obj_ids`` was evaluated.
+        """
+        sel = np.isin(self.obj_ids, np.fromiter((int(i) for i in obj_ids), dtype=np.int64))
+        if not sel.any():
+            raise ValueError(f"obj_ids: no evaluated gt of {sorted(set(obj_ids))}")
+        return add_summary(self.errors[sel], self.diameters[sel])
 
 
 def evaluate_add(
@@ -565,16 +580,8 @@ def evaluate_add(
             fn = adds if len(o.syms) > 1 else add
             rows.append((g.obj_id, fn(e.R, e.t, g.R, g.t, o.points), o.diameter))
 
-    def summarise(sel: list[tuple[int, float, float]]) -> dict[str, float]:
-        err = np.array([r[1] for r in sel])
-        dia = np.array([r[2] for r in sel])
-        return {
-            "add_01d": 100.0 * add_accuracy(err, dia, 0.1),
-            "auc": 100.0 * auc_add(err, max_threshold=100.0),
-            "median_mm": float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any() else math.nan,
-            "n_gt": float(len(sel)),
-            "n_missing": float(np.sum(~np.isfinite(err))),
-        }
-
-    per_obj = {oid: summarise([r for r in rows if r[0] == oid]) for oid in sorted(obj_ids)}
-    return AddReport(summarise(rows), per_obj, np.array([r[1] for r in rows]))
+    ids = np.array([r[0] for r in rows], dtype=np.int64)
+    err = np.array([r[1] for r in rows], dtype=np.float64)
+    dia = np.array([r[2] for r in rows], dtype=np.float64)
+    per_obj = {oid: add_summary(err[ids == oid], dia[ids == oid]) for oid in sorted(obj_ids)}
+    return AddReport(add_summary(err, dia), per_obj, err, ids, dia)

@@ -1,7 +1,7 @@
 """The demo (``catre demo``): one generated scene, SPD-like inits, one refinement, errors before/after.
 
-It renders one synthetic table-top scene in memory (:mod:`catre.data.synth`), perturbs the ground
-truth like a first-stage estimator would (the SPD error profile of :mod:`catre.data.perturb`:
+It renders one synthetic table-top scene in memory (:mod:`catre.data.sim.synth`), perturbs the ground
+truth like a first-stage estimator would (the SPD error profile of :mod:`catre.data.inits.perturb`:
 poses, sizes and detection masks), and refines every detected object of the frame in one batch.
 """
 
@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..data.perturb import perturb_objects
-from ..data.synth import SynthConfig, make_scene, render_frame
+from ..data.inits.perturb import perturb_objects
+from ..data.sim.synth import SynthConfig, make_scene, render_frame
 from ..data.types import ObjectAnnotation
 from ..eval.nocs import iou_3d_nocs
 from ..eval.pose import rotation_error_deg, translation_error_cm

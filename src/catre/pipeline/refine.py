@@ -1,10 +1,10 @@
 """Refine the inits of a whole NOCS-layout data set with any method, and write results files.
 
 Inputs: a NOCS-layout ``data`` directory (``scene_k/XXXX_{depth,mask,meta,label}``) and init
-poses in any format :func:`catre.data.inits.read_inits` reads (a ``results_*.pkl`` directory from
+poses in any format :func:`catre.data.inits.sources.read_inits` reads (a ``results_*.pkl`` directory from
 NOCS / SPD / DualPoseNet / ``catre perturb``, or the reference init JSON). All objects of a frame
-are refined in one batch; each object's mask follows the rule of :mod:`catre.data.inits` and its
-points are drawn with :func:`catre.data.inits.object_seed`, so CATRE, ICP and "no refinement"
+are refined in one batch; each object's mask follows the rule of :mod:`catre.data.inits.sources` and its
+points are drawn with :func:`catre.data.inits.sources.object_seed`, so CATRE, ICP and "no refinement"
 (:func:`make_refiner`) see exactly the same observations.
 
 Output (``out``): one ``results_*.pkl`` per frame that ``catre eval nocs`` and SPD's
@@ -38,7 +38,9 @@ from typing import Any, Literal
 import numpy as np
 
 from ..baselines import IcpRefiner, NoRefiner
-from ..data.inits import (
+from ..data.formats.nocs import list_frames, read_frame
+from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
+from ..data.inits.sources import (
     InitFrame,
     init_masks,
     object_seed,
@@ -47,9 +49,7 @@ from ..data.inits import (
     prepare_output_dir,
     read_inits,
 )
-from ..data.nocs import list_frames, read_frame
 from ..data.observation import FailReason
-from ..data.results import ImageResult, result_to_dict, write_results_pkl
 from ..data.types import Frame, ObjectAnnotation
 from ..geometry.boxes import mask_box
 from ..model.catre import CATRE
@@ -153,7 +153,7 @@ class FrameOutcome:
         final: the same for the refined poses (bit-exact inits where ``ok`` is False).
         history: ``[init, iteration 1, ...]`` poses, each as ``final``.
         ok: (B,) bool; errors: B messages ("" when refined); reasons: B reason codes ("" when
-            refined); mask_source: B rules of :mod:`catre.data.inits` ("" = no mask);
+            refined); mask_source: B rules of :mod:`catre.data.inits.sources` ("" = no mask);
             gt_ids: the gt instance lending each mask (None for own / no mask).
         n_valid: (B,) observed points before resampling; seconds: observation + refinement time.
         fit: (B,) fit score of each refined pose, NaN where not refined.
@@ -183,7 +183,7 @@ def refine_inits(
     prior: np.ndarray | None = None,
     exclusive: bool = False,
 ) -> FrameOutcome:
-    """Refine the inits of one frame: masks by the rule of :mod:`catre.data.inits`, observations
+    """Refine the inits of one frame: masks by the rule of :mod:`catre.data.inits.sources`, observations
     with per-object seeds, objects that fail kept at their init (bit for bit) and reported.
 
     Args:
@@ -498,7 +498,7 @@ def refine_dataset(
         iters: iterations (default: the refiner's).
         vis: save this many annotated frames in ``out/vis``.
         overwrite: replace the ``results_*.pkl`` already in ``out`` (otherwise refused:
-            :func:`catre.data.inits.prepare_output_dir`).
+            :func:`catre.data.inits.sources.prepare_output_dir`).
         resume: keep the results already in ``out`` (an interrupted run: files are written
             atomically) and refine only the frames without one; the files end up identical to
             an uninterrupted run's. Counted in :attr:`RefineReport.resumed`.

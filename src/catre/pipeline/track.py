@@ -8,8 +8,8 @@ truth), and is re-initialised the same way when frames are not consecutive or th
 (see :class:`catre.Tracker`); re-initialisations are counted.
 
 ``init`` replaces the ground truth by user-supplied initial poses, in any format
-:func:`catre.data.inits.read_inits` reads, used as given (no jitter). Each entry is given to a
-labelled object by the rule of :mod:`catre.data.inits` (exclusive: one entry per object). A track
+:func:`catre.data.inits.sources.read_inits` reads, used as given (no jitter). Each entry is given to a
+labelled object by the rule of :mod:`catre.data.inits.sources` (exclusive: one entry per object). A track
 starts at the first frame where its object has an entry; an object without any entry is not
 tracked (listed in the report). After a loss (or a skipped frame) the object is re-initialised
 from the file's entry for that frame when there is one; otherwise it stays lost (no prediction is
@@ -37,10 +37,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..data.inits import InitFrame, assign_gt, frame_key, prepare_output_dir, read_inits, results_name
+from ..data.formats.nocs import list_frames, read_frame
+from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
+from ..data.inits.sources import InitFrame, assign_gt, frame_key, prepare_output_dir, read_inits, results_name
 from ..data.io import atomic_write_text
-from ..data.nocs import list_frames, read_frame
-from ..data.results import ImageResult, result_to_dict, write_results_pkl
 from ..data.types import Frame, ObjectAnnotation
 from ..eval.tracking import pair_tracking_results
 from ..geometry.transforms import srt_from_pose

@@ -207,7 +207,7 @@ class FrameRefiner(abc.ABC):
             min_points: objects with fewer observed points than this are not refined (failed).
             ball: ball sampling on (off only for the ablation).
             object_seeds: B seed entropies, one per object (e.g.
-                :func:`catre.data.inits.object_seed`); default: the refiner's ``seed`` for each.
+                :func:`catre.data.inits.sources.object_seed`); default: the refiner's ``seed`` for each.
                 Every object draws its points from its own generator, so its pose does not depend
                 on the other objects of the batch or on its position in it.
             gate_init: which inits may compete with the refinement, for all objects or per object

@@ -55,7 +55,7 @@ class DataSection:
     prior: str = "bundled"  # bundled | mean_shape | box | axes
     mean_shape_path: str | None = None
     workers: int = 1
-    #: detector-like masks in training (catre.data.masks): {profile: weight}, one drawn per sample
+    #: detector-like masks in training (catre.data.sim.masks): {profile: weight}, one drawn per sample
     mask_noise: dict[str, float] = field(default_factory=dict)
     #: train on the objects of these categories only (empty: all), e.g. the unseen-category study
     include_categories: list[str] = field(default_factory=list)

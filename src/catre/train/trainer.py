@@ -33,9 +33,9 @@ from tqdm.auto import tqdm
 from ..checks import check_device
 from ..data.camera import NAMED_INTRINSICS
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
-from ..data.nocs import read_instance_models
-from ..data.shapes import load_point_models, point_model_to_shape
-from ..data.synth import SynthConfig, generate_dataset
+from ..data.formats.nocs import read_instance_models
+from ..data.sim.shapes import load_point_models, point_model_to_shape
+from ..data.sim.synth import SynthConfig, generate_dataset
 from ..eval.nocs import iou_3d_nocs
 from ..eval.pose import pose_accuracy, rotation_error_deg, translation_error_cm
 from ..model.catre import CATRE, Pose

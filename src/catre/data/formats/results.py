@@ -31,13 +31,13 @@ from typing import Any, Literal
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from ..checks import ROTATION_ATOL, check_id
-from ..geometry.boxes import mask_box
-from ..geometry.rotations import is_rotation
-from ..geometry.symmetry import CATEGORIES
-from ..geometry.transforms import pose_from_srt
-from .io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
-from .types import ObjectAnnotation, ReadReport
+from ...checks import ROTATION_ATOL, check_id
+from ...geometry.boxes import mask_box
+from ...geometry.rotations import is_rotation
+from ...geometry.symmetry import CATEGORIES
+from ...geometry.transforms import pose_from_srt
+from ..io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
+from ..types import ObjectAnnotation, ReadReport
 
 __all__ = [
     "ImageResult",
@@ -529,7 +529,7 @@ def read_raw_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     name, as SPD's ``evaluate.py``; image order only matters for score ties across images) or
     one pickle holding a dict or a list of dicts.
 
-    Each dict is validated with :func:`catre.data.results.result_from_dict` (shapes, NaN,
+    Each dict is validated with :func:`catre.data.formats.results.result_from_dict` (shapes, NaN,
     rotations, sizes) but returned unchanged, so no float round trip alters a threshold decision.
     """
 

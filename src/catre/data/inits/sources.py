@@ -38,12 +38,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in geometry; kept public here
-from .bop import model_to_box_translation
-from .bop_results import group_by_image, read_bop_results
-from .io import load_pickle
-from .results import decode_rle, read_init_json, read_results_dir
-from .types import Frame, ObjectAnnotation
+from ...geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in geometry; kept public here
+from ..formats.bop import model_to_box_translation
+from ..formats.bop_results import group_by_image, read_bop_results
+from ..formats.results import decode_rle, read_init_json, read_results_dir
+from ..io import load_pickle
+from ..types import Frame, ObjectAnnotation
 
 __all__ = [
     "MIN_BOX_IOU",
@@ -123,7 +123,7 @@ class InitFrame:
     Attributes:
         frame_id: ``"scene_1/0000"`` (NOCS) or ``"000048/000001"`` (BOP scene/image).
         objects: the inits, in source order.
-        result: the source :class:`~catre.data.results.ImageResult` (results files: gt and every
+        result: the source :class:`~catre.data.formats.results.ImageResult` (results files: gt and every
             other key, for write-back), else None.
         source: the file the frame came from.
         single_file: the source file holds this frame only (its name can be kept).
@@ -297,7 +297,7 @@ def read_bop_inits(
     """Read a BOP19 results CSV: ``(one InitFrame per image, the CSV rows)``.
 
     Each row becomes an :class:`InitObject` at the model box centre (``t = t_m2c + R @ center``,
-    metres) with the box of ``infos`` (``models_info.json``, :func:`catre.data.bop.load_models_info`)
+    metres) with the box of ``infos`` (``models_info.json``, :func:`catre.data.formats.bop.load_models_info`)
     as its size; ``index`` is the row number, ``frame_id`` ``"{scene_id:06d}/{im_id:06d}"``.
     ``names`` maps an obj_id to a category name (default ``"obj_{obj_id:06d}"``).
 

@@ -8,7 +8,7 @@ CSV (one header line, then one estimate per line)::
 ``R`` (9 values, row-major, spaces) and ``t`` (3 values, mm) are the BOP pose of the *model
 origin* (``cam_R_m2c`` / ``cam_t_m2c``: ``x_cam = R @ x_model + t``); ``time`` is the method's
 seconds for the whole image, the same on every row of an image, ``-1`` when unknown. Converting
-to this project's box-centre poses is :func:`catre.data.bop.model_to_box_translation`.
+to this project's box-centre poses is :func:`catre.data.formats.bop.model_to_box_translation`.
 
 Targets (``test_targets_bop19.json``): a list of ``{"scene_id", "im_id", "obj_id",
 "inst_count"}``, the (image, object) pairs a BOP19 evaluation counts.
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import check_rotations
-from .io import load_json
+from ...checks import check_rotations
+from ..io import load_json
 
 __all__ = [
     "BOP_CSV_HEADER",

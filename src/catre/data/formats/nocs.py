@@ -21,12 +21,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..checks import as_finite_array, as_whole_array, check_rotations
-from ..geometry.symmetry import CATEGORIES
-from .camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
-from .depth import load_depth, read_image
-from .io import load_pickle, natural_key
-from .types import Frame, ObjectAnnotation, ReadReport
+from ...checks import as_finite_array, as_whole_array, check_rotations
+from ...geometry.symmetry import CATEGORIES
+from ..camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
+from ..depth import load_depth, read_image
+from ..io import load_pickle, natural_key
+from ..types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [
     "MASK_BACKGROUND",

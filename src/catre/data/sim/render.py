@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from .camera import Intrinsics
+from ..camera import Intrinsics
 
 __all__ = [
     "RenderResult",

@@ -1,6 +1,6 @@
 """Synthetic scenes written in the BOP layout (``catre synth --format bop``), for instance-level work.
 
-The scenes and frames are those of :mod:`catre.data.synth` (same seeds, same renders); only the
+The scenes and frames are those of :mod:`catre.data.sim.synth` (same seeds, same renders); only the
 files differ. Every object of every scene is its own BOP object (procedural shapes are drawn per
 scene, so no two scenes share one): ``obj_id = 10 * scene + inst_id``. Layout under ``OUT``:
 
@@ -9,7 +9,7 @@ scene, so no two scenes share one): ``obj_id = 10 * scene + inst_id``. Layout un
   (``bbox_obj``, ``bbox_visib``, ``px_count_all``, ``px_count_valid``, ``px_count_visib``,
   ``visib_fract``), ``depth/{im:06d}.png``, ``rgb/{im:06d}.png``, ``mask_visib/{im:06d}_{gt:06d}.png``
   (exact visible masks) and ``mask_det/{im:06d}_{gt:06d}.png`` (detector-like masks of the
-  ``mask_profile``, :mod:`catre.data.masks`: what a real detector would hand the refiner);
+  ``mask_profile``, :mod:`catre.data.sim.masks`: what a real detector would hand the refiner);
 - ``models/obj_{id:06d}.ply`` (mm) and ``models/models_info.json`` (``diameter``, box,
   ``symmetries_continuous`` about the model y axis for bottles, bowls and cans).
 
@@ -31,9 +31,9 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from ..geometry.symmetry import SYMMETRIC_CATEGORIES
-from .camera import Intrinsics
-from .io import atomic_write_text
+from ...geometry.symmetry import SYMMETRIC_CATEGORIES
+from ..camera import Intrinsics
+from ..io import atomic_write_text
 from .masks import corrupt_mask
 from .render import render_scene
 
@@ -114,7 +114,7 @@ def write_bop_frame(
     rng: np.random.Generator,
     mask_profile: str = "maskrcnn",
 ) -> int:
-    """Write one rendered frame (:class:`catre.data.synth.FrameData`) of ``scene`` as BOP image
+    """Write one rendered frame (:class:`catre.data.sim.synth.FrameData`) of ``scene`` as BOP image
     ``frame_index``; returns the number of gt objects written."""
     d = out / BOP_SPLIT / f"{scene.index:06d}"
     for sub in ("depth", "rgb", "mask_visib", "mask_det", ".parts"):

@@ -49,8 +49,8 @@ from tqdm import tqdm
 
 from catre.geometry.symmetry import CATEGORIES, category_id
 
-from .camera import REAL275, Intrinsics
-from .io import atomic_write_bytes, atomic_write_text, load_pickle
+from ..camera import REAL275, Intrinsics
+from ..io import atomic_write_bytes, atomic_write_text, load_pickle
 from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
 from .synth_bop import bop_frame_done, finish_bop, write_bop_frame, write_bop_models
@@ -98,9 +98,9 @@ class SynthConfig:
     #: in a sequence, objects also slide and turn slowly on the table
     moving_objects: bool = False
     fps: float = 30.0
-    #: files written: "nocs" (REAL275 layout) or "bop" (:mod:`catre.data.synth_bop`)
+    #: files written: "nocs" (REAL275 layout) or "bop" (:mod:`catre.data.sim.synth_bop`)
     layout: str = "nocs"
-    #: the detector-like masks of the BOP layout's ``mask_det`` (a :mod:`catre.data.masks` profile)
+    #: the detector-like masks of the BOP layout's ``mask_det`` (a :mod:`catre.data.sim.masks` profile)
     mask_profile: str = "maskrcnn"
 
     def __post_init__(self) -> None:

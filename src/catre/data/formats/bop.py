@@ -12,7 +12,7 @@ Object-frame convention: BOP poses place the *model origin*; this project's pose
 translation is kept in ``extra["t_m2c"]`` and the offset in ``extra["model_center"]`` (metres).
 :func:`model_to_box_translation` / :func:`box_to_model_translation` convert between the two.
 
-Results files (the BOP19 CSV) and target lists are read and written by :mod:`catre.data.bop_results`.
+Results files (the BOP19 CSV) and target lists are read and written by :mod:`catre.data.formats.bop_results`.
 """
 
 from __future__ import annotations
@@ -26,12 +26,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from ..checks import check_id, check_rotations
-from .camera import Intrinsics
-from .depth import load_depth
-from .io import load_json
-from .priors import fps_prior, resolve_prior
-from .types import Frame, ObjectAnnotation, ReadReport
+from ...checks import check_id, check_rotations
+from ..camera import Intrinsics
+from ..depth import load_depth
+from ..io import load_json
+from ..priors import fps_prior, resolve_prior
+from ..types import Frame, ObjectAnnotation, ReadReport
 
 if TYPE_CHECKING:
     import trimesh

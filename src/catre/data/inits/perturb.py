@@ -35,15 +35,15 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
-from ..geometry.boxes import mask_box
-from . import nocs
-from .bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
-from .bop_results import BopEstimate, write_bop_results
-from .dataset import InitNoise
-from .inits import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, results_name
-from .masks import MaskNoise, corrupt_mask
-from .results import ImageResult, encode_rle, write_init_json, write_results_pkl
-from .types import Frame, ObjectAnnotation
+from ...geometry.boxes import mask_box
+from ..dataset import InitNoise
+from ..formats import nocs
+from ..formats.bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
+from ..formats.bop_results import BopEstimate, write_bop_results
+from ..formats.results import ImageResult, encode_rle, write_init_json, write_results_pkl
+from ..sim.masks import MaskNoise, corrupt_mask
+from ..types import Frame, ObjectAnnotation
+from .sources import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, results_name
 
 __all__ = [
     "BOP_PROFILES",
@@ -236,7 +236,7 @@ def profile_by_name(name: str, multiplier: float = 1.0) -> NoiseProfile | GtNois
 
 
 def object_rng(seed: int, frame_id: str, inst_id: int) -> np.random.Generator:
-    """The generator of one object: seeded by :func:`catre.data.inits.object_seed`
+    """The generator of one object: seeded by :func:`catre.data.inits.sources.object_seed`
     ``(seed, crc32(frame_id), inst_id)``."""
     return np.random.default_rng(object_seed(seed, frame_id, inst_id))
 
@@ -389,7 +389,7 @@ def perturb_objects(
         frame_id: e.g. ``"scene_1/0000"``.
         masks: ``{inst_id: (H, W) bool}`` gt masks; when given each prediction gets a perturbed
             ``mask`` and the ``bbox`` of that mask, otherwise the gt ``bbox``.
-        mask_noise: a detector-like mask profile (:mod:`catre.data.masks`: ``"maskrcnn"``, ...)
+        mask_noise: a detector-like mask profile (:mod:`catre.data.sim.masks`: ``"maskrcnn"``, ...)
             used instead of the profile's own dilation / erosion; needs ``labels``, the (H, W)
             instance image, and uses ``depth`` (leakage only onto pixels with a depth). Its draws
             come from a second generator of the object, so the poses do not change with it.
@@ -494,11 +494,11 @@ def perturb_dataset(
     ``fmt="results"``: ``out`` is a directory of ``results_*.pkl`` (gt from the labels; preds
     the perturbed poses; ``image_path`` = frame id; ``pred_inst_ids`` = the gt instance id of
     each prediction; ``pred_masks_rle`` = the profile's detection mask of each prediction, COCO
-    RLE, as :mod:`catre.data.inits` reads it). ``fmt="json"``: ``out`` is the reference init
+    RLE, as :mod:`catre.data.inits.sources` reads it). ``fmt="json"``: ``out`` is the reference init
     JSON (absolute sizes, ``pose_est``, ``bbox_est``, ``score``, ``mug_handle``, ``segmentation``
     of the perturbed mask, plus ``inst_id``).
 
-    ``mask_noise``: detection masks from a mask profile of :mod:`catre.data.masks` (leakage,
+    ``mask_noise``: detection masks from a mask profile of :mod:`catre.data.sim.masks` (leakage,
     bleed, truncation) instead of the profile's dilation / erosion.
 
     An ``out`` directory that already holds ``results_*.pkl`` files is refused (a later
@@ -566,7 +566,7 @@ def perturb_bop(
     """Write a BOP19 results CSV of init poses for every gt object of the BOP split ``data``
     (an existing ``out`` file is refused unless ``overwrite``).
 
-    Each object (its box centre, :mod:`catre.data.bop`) is perturbed by the instance-level profile
+    Each object (its box centre, :mod:`catre.data.formats.bop`) is perturbed by the instance-level profile
     (:data:`BOP_PROFILES`; rotation about a random axis, translation larger along the viewing ray)
     with its own generator (:func:`object_rng` of the frame id and gt index), and written back as
     the pose of the model origin (mm); ``score`` falls with the error, ``time`` is -1.
