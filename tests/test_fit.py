@@ -140,3 +140,33 @@ def test_given_category_priors_replace_the_bundled_ones(scene, tmp_path) -> None
         make_refiner("catre", model, priors={"teapot": boxes["mug"]}).refine_frame(
             frame.depth_mm, K, masks, cats, R, t, s
         )
+
+
+@pytest.mark.parametrize("level", ["category", "instance"])
+def test_half_background_points_still_give_finite_reported_poses(level: str) -> None:
+    """Half of every cloud is table (a plane under the object): the shipped refiners return finite
+    poses with a fit score in [0, 1] for every object, and the fit tells the mess apart."""
+    rng = np.random.default_rng(4)
+    prior = bundled_prior("mug").astype(np.float64)
+    s = np.array([0.12, 0.09, 0.1])
+    R = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), math.radians(-30))
+    t = np.array([0.02, 0.05, 0.7])
+    surface = (prior * s) @ R.T + t
+    obj = surface[surface[:, 2] < t[2]][:300]
+    u, v = rng.uniform(-0.15, 0.15, (2, 300))
+    table = t + np.outer(u, R[:, 0]) + np.outer(v, R[:, 2]) - 0.5 * s[1] * R[:, 1]
+    clean = np.stack([obj, obj])
+    leaky = np.stack([np.concatenate([obj[:150], table[:150]]), np.concatenate([obj[150:], table[150:]])])
+    R0 = np.stack([axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), math.radians(d)) @ R for d in (5, -8)])
+    t0 = np.stack([t + 0.01, t - 0.01])
+    if level == "category":
+        ref = catre.Refiner.from_pretrained()
+        args = (["mug", "mug"], R0, t0, np.stack([s * 1.1, s * 0.9]))
+    else:
+        ref = catre.Refiner.from_pretrained("catre_instance")
+        args = (np.stack([prior * s, prior * s]), R0, t0)  # the model's origin is its box centre
+    good, bad = ref.refine(clean, *args), ref.refine(leaky, *args)
+    for out in (good, bad):
+        assert np.all(np.isfinite(out.R)) and np.all(np.isfinite(out.t)) and np.all(np.isfinite(out.s))
+        assert np.all((out.fit >= 0) & (out.fit <= 1))
+    assert np.all(bad.fit < good.fit)  # half the points are off the object: the fit says so

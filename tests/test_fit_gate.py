@@ -146,8 +146,8 @@ def test_the_gate_at_the_instance_level() -> None:
     obs, R, t, _, _ = _object()
     model_points = (bundled_prior("camera") * np.array([0.12, 0.09, 0.1])).astype(np.float64)
     net = turning_model(8.0, "catre_instance_256")
-    plain = catre.Refiner(net, fit_gate=False).refine(obs, model_points, R, t, iters=3)
-    gated = catre.Refiner(net, fit_gate=True).refine(obs, model_points, R, t, iters=3)
+    plain = catre.Refiner(net, fit_gate=False, icp_finish=None).refine(obs, model_points, R, t, iters=3)
+    gated = catre.Refiner(net, fit_gate=True, icp_finish=None).refine(obs, model_points, R, t, iters=3)
     assert round(_angle(plain.R, R)) == 24
     assert round(_angle(gated.R, R)) == 8 and gated.fit > plain.fit
 

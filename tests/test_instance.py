@@ -334,7 +334,8 @@ def test_perturb_refine_and_eval_bop_instance_level(bop_synth: Path, tmp_path: P
     save_checkpoint(ckpt, identity_model("catre_instance_256"))
     out = tmp_path / "refined"
     args = ["refine", "--format", "bop", "--data", str(split), "--models", str(models), "--init", str(init)]
-    assert main([*args, "--out", str(out), "--ckpt", str(ckpt), "--masks", "mask_det", "--no-progress"]) == 0
+    assert main([*args, "--out", str(out), "--ckpt", str(ckpt), "--masks", "mask_det", "--no-progress",
+                 "--no-icp-finish"]) == 0  # fmt: skip
     a, b = read_bop_results(init), read_bop_results(out / "results.csv")
     assert len(a) == len(b)
     for x, y in zip(a, b, strict=True):  # zero deltas: the init comes back through both frames

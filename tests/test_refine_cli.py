@@ -104,8 +104,8 @@ def _raw(directory: Path) -> dict[str, dict]:
 
 
 def _summary_counts(text: str) -> tuple[int, int]:
-    """(objects refined, frames) of ``catre refine``'s ``refined N objects in F frames`` line."""
-    m = re.search(r"refined (\d+) objects in (\d+) frames", text)
+    """(objects refined, frames) of ``catre refine``'s ``refined N of M objects in F frames`` line."""
+    m = re.search(r"refined (\d+) of \d+ objects in (\d+) frames", text)
     assert m, text
     return int(m[1]), int(m[2])
 
@@ -235,7 +235,8 @@ def test_refine_cli_failed_object_keeps_init(
     np.testing.assert_allclose(bad["pred_RTs"][1:], src[first.name]["pred_RTs"][1:], atol=1e-5)
     n_obj = sum(len(g["refine_ok"]) for g in got.values())
     assert _summary_counts(text) == (n_obj - 1, len(got))
-    assert "1 objects not refined" in text
+    assert "1 object(s) not refined, kept at their init" in text
+    assert re.search(r"\n  \S+, object 0: .*ball", text), text  # named, with its reason
 
 
 @pytest.fixture(scope="module")
@@ -397,3 +398,35 @@ def test_refine_cli_priors_file_and_fit_gate(
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"no archive")
     assert main([*args, "--out", str(tmp_path / "x"), "--priors", str(bad)]) == 1
+
+
+def test_one_unusable_init_is_reported_and_the_frame_refined(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    """A 9 m box among a frame's inits: that object keeps its init with reason bad_init, the
+    others of its frame are refined (the frame is not skipped)."""
+    data, init_dir, _ = dataset
+    ckpt = save_checkpoint(tmp_path / "identity.pt", identity_model())
+    init = tmp_path / "init"
+    shutil.copytree(init_dir, init)
+    first = sorted(init.glob("results_*.pkl"))[0]
+    d = load_pickle(first)
+    d["pred_RTs"] = d["pred_RTs"].copy()
+    d["pred_RTs"][0, :3, :3] *= 9.0 / np.linalg.norm(
+        d["pred_scales"][0] * np.linalg.norm(d["pred_RTs"][0, :3, 0])
+    )
+    first.write_bytes(pickle.dumps(d))
+    before = first.read_bytes()
+    out = tmp_path / "out"
+    assert main(["refine", "--data", str(data), "--init", str(init), "--out", str(out), "--ckpt", str(ckpt),
+                 "--iters", "1", "--no-progress"]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    got = _raw(out)[first.name]
+    assert got["refine_ok"].tolist() == [False] + [True] * (len(got["refine_ok"]) - 1)
+    assert (
+        got["refine_reasons"][0] == "bad_init"
+        and "unusable init: s must be box sides" in got["refine_errors"][0]
+    )
+    np.testing.assert_array_equal(got["pred_RTs"][0], d["pred_RTs"][0])  # kept, bit for bit
+    assert "skipped" not in text and "object 0: unusable init" in text
+    assert first.read_bytes() == before

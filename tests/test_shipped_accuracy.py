@@ -9,7 +9,8 @@ on every run):
   (``catre perturb --profile spd --masks maskrcnn``), refined by
   :func:`catre.pipeline.refine_dataset` and scored with :func:`catre.eval.nocs.evaluate_nocs`
   (the NOCS protocol's mAP over the six classes): 5°2cm and IoU75;
-- instance level (``catre_instance``, :data:`INSTANCE_OPTIONS`): the first 4 scenes x 2 views of
+- instance level (``catre_instance``, :data:`INSTANCE_OPTIONS`: its preset with and without the
+  ICP finish): the first 4 scenes x 2 views of
   the README's BOP set (``catre synth --format bop --frames 2 --seed 7001``, 40 scenes there and
   in ``scripts/instance_eval.py``), 26 estimates of 13 objects, PoseCNN-like inits
   (``catre perturb --format bop --profile posecnn``), :func:`catre.pipeline.refine_bop` on the
@@ -75,8 +76,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "refine": {"precision": "fp32"},  # catre refine's preset: fit gate, 4 draws, the camera hold
     "fast": {"precision": "fp32"},  # catre.Refiner's and catre demo's: fit gate, early exit
 }
-#: The instance-level options guarded (:func:`_instance_refiner`): the entry's preset (fast).
-INSTANCE_OPTIONS: dict[str, Any] = {"precision": "fp32"}
+#: The instance-level configurations guarded (:func:`_instance_refiner`): the entry's preset
+#: (fast, with the ICP finish) and the same without the finish.
+INSTANCE_OPTIONS: dict[str, dict[str, Any]] = {
+    "instance": {"precision": "fp32"},
+    "instance_no_finish": {"precision": "fp32", "icp_finish": None},
+}
 
 #: The sets: ``generate_dataset(out, n_scenes, seed, SynthConfig(**config))``, then the inits
 #: ``perturb_dataset(data, **CATEGORY_INITS)`` / ``perturb_bop(split, models, **INSTANCE_INITS)``.
@@ -106,7 +111,8 @@ MEASURED: dict[str, dict[str, float]] = {
     "refine": {"5deg_2cm": 65.56, "iou_75": 82.25},  # 4 draws; thresholds 63.56, 80.25
     "fast": {"5deg_2cm": 65.56, "iou_75": 82.25},  # early exit (3 deg, 3 %); thresholds 63.56, 80.25
     "instance_none": {"add_01d": 73.08, "auc": 79.06, "n_gt": 26},
-    "instance": {"add_01d": 88.46, "auc": 86.15},  # thresholds 86.46, 85.15
+    "instance": {"add_01d": 92.31, "auc": 92.34},  # ICP finish; thresholds 90.31, 91.34
+    "instance_no_finish": {"add_01d": 88.46, "auc": 86.28},  # thresholds 86.46, 85.28
 }
 
 #: Points every configuration gains over its inits at least, on every metric: a floor that holds
@@ -118,8 +124,8 @@ def _category_refiner(model: CATRE, name: str) -> Any:
     return make_refiner("catre", model, name, entry=get_entry(CATEGORY_WEIGHTS), **PRESETS[name])
 
 
-def _instance_refiner(model: CATRE) -> Any:
-    return make_refiner("catre", model, entry=get_entry(INSTANCE_WEIGHTS), **INSTANCE_OPTIONS)
+def _instance_refiner(model: CATRE, name: str) -> Any:
+    return make_refiner("catre", model, entry=get_entry(INSTANCE_WEIGHTS), **INSTANCE_OPTIONS[name])
 
 
 def _nocs_scores(results: Path) -> dict[str, float]:
@@ -153,10 +159,14 @@ def instance_scores(root: Path) -> dict[str, dict[str, float]]:
                      progress=False)  # fmt: skip
     split, models, init = root / "test", root / "models", root / "init.csv"
     perturb_bop(split, models, init, progress=False, **INSTANCE_INITS)
-    ref = _instance_refiner(load_pretrained(INSTANCE_WEIGHTS))
-    refine_bop(split, models, init, root / "refined", ref, masks="mask_det", progress=False)
+    model = load_pretrained(INSTANCE_WEIGHTS)
+    csvs = {"instance_none": init}
+    for name in INSTANCE_OPTIONS:
+        refine_bop(split, models, init, root / name, _instance_refiner(model, name), masks="mask_det",
+                   progress=False)  # fmt: skip
+        csvs[name] = root / name / "results.csv"
     out = {}
-    for name, csv in (("instance_none", init), ("instance", root / "refined" / "results.csv")):
+    for name, csv in csvs.items():
         s = evaluate_add(csv, split, models, progress=False).summary
         out[name] = {k: s[k] for k in (*INSTANCE_METRICS, "n_gt")}
     return out
@@ -200,5 +210,6 @@ def test_instance_set_is_the_measured_one(instance: dict[str, dict[str, float]])
     _check_set(instance["instance_none"], MEASURED["instance_none"])
 
 
-def test_instance_accuracy(instance: dict[str, dict[str, float]]) -> None:
-    _check_accuracy("instance", instance["instance"], instance["instance_none"], INSTANCE_METRICS)
+@pytest.mark.parametrize("name", list(INSTANCE_OPTIONS))
+def test_instance_accuracy(instance: dict[str, dict[str, float]], name: str) -> None:
+    _check_accuracy(name, instance[name], instance["instance_none"], INSTANCE_METRICS)

@@ -193,6 +193,26 @@ def test_an_interrupted_generation_resumes_to_the_same_files(
         generate_dataset(tmp_path, 1, seed=4, config=cfg, progress=False)
 
 
+def test_a_finished_data_set_is_never_rewritten_by_another_run(
+    dataset: tuple[Path, SynthConfig], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Another scene count over a finished folder is refused (its synth_info would describe scenes
+    it does not hold); the same run again keeps every file and says it was complete."""
+    _, cfg = dataset
+    generate_dataset(tmp_path, 1, seed=3, config=cfg, progress=False)
+    before = {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+    with pytest.raises(
+        ValueError, match=rf"{tmp_path} holds frames of another synthetic data set .*scene count"
+    ):
+        generate_dataset(tmp_path, 2, seed=3, config=cfg, progress=False)
+    assert {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()} == before
+    with caplog.at_level("INFO", logger="catre.data.sim.synth"):
+        generate_dataset(tmp_path, 1, seed=3, config=cfg, progress=False)
+    assert "was already complete: kept its 2 frames" in caplog.text
+    assert "stopped before it finished" not in caplog.text
+    assert {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()} == before
+
+
 def _object_coords(depth_m: np.ndarray, mask: np.ndarray, lab: dict, i: int, K: Intrinsics) -> np.ndarray:
     """Masked depth of instance ``i`` of the label, mapped into its unit box: ``(N, 3)``."""
     pts = backproject(depth_m, K.K, mask == lab["instance_ids"][i]).astype(np.float64)

@@ -21,6 +21,7 @@ __all__ = [
     "MIN_SIZE",
     "ROTATION_ATOL",
     "as_finite_array",
+    "as_real_array",
     "as_whole_array",
     "check_id",
     "check_model_points",
@@ -53,6 +54,17 @@ def _as_float64(x: Any, name: str) -> np.ndarray:
     if a.dtype.kind not in "iuf":
         raise ValueError(f"{name} must hold real numbers (int or float), got dtype {a.dtype}")
     return a.astype(np.float64, copy=False)
+
+
+def as_real_array(x: Any, name: str) -> np.ndarray:
+    """``x`` (numpy array, torch tensor or nested sequence, any shape ``(...)``) -> ``(...)`` float64,
+    NaN / inf kept (for file readers that report them per object).
+
+    Raises:
+        ValueError: naming ``name``, when ``x`` holds bools, complex numbers, strings or objects,
+            or is ragged.
+    """
+    return _as_float64(x, name)
 
 
 def as_finite_array(x: Any, name: str) -> np.ndarray:

@@ -166,6 +166,16 @@ def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = 
         "its centre and size each by less than FRAC of its box diagonal",
     )
     ex.add_argument("--no-early-exit", action="store_true", help="every object runs every iteration")
+    icp = g.add_mutually_exclusive_group()
+    icp.add_argument(
+        "--icp-finish",
+        type=float,
+        metavar="FRAC",
+        help="instance level: finish with rigid ICP of each object's model (Open3D), correspondences "
+        "within FRAC of its box diagonal; kept only where it fits at least as well (default: the "
+        "preset's, 0.1; off in paper)",
+    )
+    icp.add_argument("--no-icp-finish", action="store_true", help="instance level: no ICP finish")
     g.add_argument(
         "--precision",
         choices=("fp32", "bf16", "auto"),
@@ -202,6 +212,7 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
         "gate_init": getattr(args, "gate_init", None),
         "precision": args.precision,
         "early_exit": _early_exit(args),
+        "icp_finish": getattr(args, "icp_finish", None),
         "seed": getattr(args, "seed", None),
         "recrop": True if getattr(args, "recrop", False) else None,
         "remove_plane": True if getattr(args, "remove_plane", False) else None,
@@ -213,6 +224,8 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
     overrides = {k: v for k, v in flags.items() if v is not None}
     if getattr(args, "no_early_exit", False) or (flags["recrop"] and flags["early_exit"] is None):
         overrides["early_exit"] = None
+    if getattr(args, "no_icp_finish", False):
+        overrides["icp_finish"] = None
     return get_options(preset, **overrides)
 
 
@@ -225,9 +238,11 @@ def catre_flags_given(args: argparse.Namespace) -> list[str]:
     """The CATRE-only flags given on the command line (refused with a baseline method)."""
     names = {"preset": "--preset", "fit_gate": "--fit-gate", "draws": "--draws", "rot_iters": "--rot-iters",
              "gate_init": "--gate-init", "precision": "--precision",
-             "early_exit": "--early-exit"}  # fmt: skip
+             "early_exit": "--early-exit", "icp_finish": "--icp-finish"}  # fmt: skip
     given = [flag for k, flag in names.items() if getattr(args, k, None) is not None]
-    return [*given, "--no-early-exit"] if getattr(args, "no_early_exit", False) else given
+    given += [f for k, f in (("no_early_exit", "--no-early-exit"), ("no_icp_finish", "--no-icp-finish"))
+              if getattr(args, k, False)]  # fmt: skip
+    return given
 
 
 def icp_options(args: argparse.Namespace) -> dict[str, object]:
@@ -248,11 +263,14 @@ def print_refine_report(rep: RefineReport) -> None:
     if rep.method == "none":
         print(f"copied the inits of {rep.done} {unit}s -> {where} (method none)")
     else:
-        print(
-            f"refined {rep.n_obj - rep.n_failed} objects in {rep.done} {unit}s -> {where} with {rep.method} "
-            f"({rep.n_failed} objects not refined (no mask / observation failed / diverged): kept at init, "
-            "refine_ok=False)"
-        )
+        print(f"refined {rep.n_obj - rep.n_failed} of {rep.n_obj} objects in {rep.done} {unit}s -> {where} "
+              f"with {rep.method}")  # fmt: skip
+    if rep.failed:
+        print(f"{len(rep.failed)} object(s) not refined, kept at their init (refine_ok=False):")
+        for line in rep.failed[:10]:
+            print(f"  {line}")
+        if len(rep.failed) > 10:
+            print(f"  ... and {len(rep.failed) - 10} more (refine_errors in the results files)")
     if rep.resumed:
         print(f"kept the results of {rep.resumed} {unit}(s) written by an earlier run (--resume)")
     if rep.broken:
@@ -272,7 +290,9 @@ def print_refine_report(rep: RefineReport) -> None:
     if rep.method != "none":
         rate = rep.objects_per_s
         per_s = rep.done / rep.wall if rep.wall > 0 else float("nan")
+        net = f"{rep.iters} iterations, {rep.device}, {rep.precision}"
+        how = net if rep.method == "catre" else rep.method
         print(
-            f"speed: {rate:.1f} objects/s (observation + refinement, {rep.iters} iterations, {rep.device}, "
-            f"{rep.precision}); {per_s:.2f} {unit}s/s including file I/O"
+            f"speed: {rate:.1f} objects/s (observation + refinement, {how}); {per_s:.2f} {unit}s/s "
+            "including file I/O"
         )

@@ -56,7 +56,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as exc:  # OSError: missing, existing, read-only or wrong-kind paths
         print(f"catre {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"catre {args.command}: interrupted{_resume_hint(args)}", file=sys.stderr)
+        return 130  # 128 + SIGINT, as a shell reports it
     return int(result or 0)
+
+
+def _resume_hint(args: argparse.Namespace) -> str:
+    """How to continue an interrupted run, for the commands that can."""
+    if args.command == "refine" and getattr(args, "format", "nocs") == "nocs":
+        return "; the frames refined so far are kept: rerun with --resume to refine the rest"
+    if args.command == "train":
+        return "; rerun with --resume to continue from the last checkpoint in --out"
+    if args.command == "synth":
+        return "; rerun the same command to finish: the frames written so far are kept"
+    return ""
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from ..checks import check_id
 from ..geometry.boxes import model_box
 from ..geometry.rotations import axis_angle_to_matrix, perturb_rotation
 from ..geometry.symmetry import CATEGORIES, is_symmetric, y_symmetry_rotations
@@ -152,7 +153,8 @@ def _bop_annotations(
     :func:`read_bop_frame`, which validates them when the frame is read)."""
     out = []
     for g, e in enumerate(scene.gt.get(im_id, [])):
-        oid = int(e["obj_id"])
+        where = f"{scene.scene_dir / 'scene_gt.json'}: image {im_id} entry {g} obj_id"
+        oid = check_id(e.get("obj_id"), where)
         if oid not in models_info:
             continue
         info = models_info[oid]

@@ -145,6 +145,26 @@ def save_checkpoint(
 TRAIN_STATE_FORMAT = "catre-train-state"
 
 
+def _check_config_sizes(config: CatreConfig, state: Mapping[str, torch.Tensor], source: str) -> None:
+    """Refuse a config whose sizes no tensor of the weights has, before the network is built: a
+    config asking for 10^12 points would otherwise allocate its weights first. Each size the
+    network's weights are made of (the point count that ``conv_p`` pools, the feature widths)
+    appears as a dimension of some tensor of a matching state dict."""
+    largest = max((max(v.shape, default=1) for v in state.values()), default=0)
+    sizes = {
+        "n_obs + n_prior": config.n_points if config.rot_pool == "conv_p" else 0,
+        "global_dim": config.global_dim,
+        "point_dim": config.point_dim,
+        "feat_dim": config.feat_dim,
+    }
+    too_big = [f"{k} = {v}" for k, v in sizes.items() if v > largest]
+    if too_big:
+        raise CheckpointError(
+            f"{source}: its config asks for {', '.join(too_big)}, larger than any tensor of its weights "
+            f"(largest dimension {largest}): the config does not describe these weights"
+        )
+
+
 def load_checkpoint(path: str | os.PathLike) -> tuple[CATRE, dict[str, Any]]:
     """Load a catre checkpoint; returns ``(model in eval mode, the whole payload)``.
 
@@ -163,8 +183,9 @@ def load_checkpoint(path: str | os.PathLike) -> tuple[CATRE, dict[str, Any]]:
         config = CatreConfig.from_dict(dict(obj["config"]))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad or missing 'config': {exc}") from exc
-    model = CATRE(config)
     state = extract_state_dict(obj["model"], source=str(path))
+    _check_config_sizes(config, state, str(path))
+    model = CATRE(config)
     check_state_dict(model, state, source=str(path))
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return model.eval(), dict(obj)

@@ -7,6 +7,7 @@ The exported graph takes camera-frame inputs and returns the next pose, so a dep
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -45,32 +46,64 @@ def example_inputs(net: CATRE, batch: int = 2) -> tuple[torch.Tensor, ...]:
 
 
 def export_step(
-    net: CATRE, path: str | os.PathLike, fmt: Literal["pt2", "onnx"] = "pt2", batch: int = 2
+    net: CATRE,
+    path: str | os.PathLike,
+    fmt: Literal["pt2", "onnx"] = "pt2",
+    batch: int = 2,
+    overwrite: bool = False,
 ) -> Path:
-    """Export one iteration of ``net`` (eval mode, fp32) with a dynamic batch dimension."""
+    """Export one iteration of ``net`` (eval mode, fp32) with a dynamic batch dimension to ``path``.
+
+    The file is written under a temporary name in the same folder and renamed when complete, so an
+    interrupted or failed export leaves no partial file (and an existing one untouched).
+
+    Raises:
+        ValueError: ``path`` exists and ``overwrite`` is False, is a directory, or cannot be
+            written (each naming it); ``fmt`` unknown; ONNX without its packages.
+    """
+    if fmt not in ("pt2", "onnx"):
+        raise ValueError(f"fmt must be 'pt2' or 'onnx', got {fmt!r}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    step = RefineStep(net).eval()
-    inputs = example_inputs(net, batch)
-    B = torch.export.Dim("batch", min=1, max=4096)
-    dynamic = ({0: B}, {0: B}, {0: B}, {0: B}, {0: B})
-    if fmt == "pt2":
-        with torch.no_grad():
-            program = torch.export.export(step, inputs, dynamic_shapes=dynamic)
-        torch.export.save(program, path)
-    elif fmt == "onnx":
+    if path.is_dir():
+        raise ValueError(f"out {path} is a directory; give a file path")
+    if path.exists() and not overwrite:
+        raise ValueError(
+            f"out {path} already exists; pass overwrite=True (catre export --overwrite) to replace it"
+        )
+    if fmt == "onnx":
         try:
             import onnxscript  # noqa: F401  (the dynamo exporter needs it)
         except ImportError as exc:
             raise ValueError(
                 "ONNX export needs the 'onnx' and 'onnxscript' packages: pip install catre[export]"
             ) from exc
-        torch.onnx.export(
-            step, inputs, str(path), dynamo=True, dynamic_shapes=dynamic,
-            input_names=["obs", "prior", "R", "t", "s"], output_names=["R_out", "t_out", "s_out"],
-        )  # fmt: skip
-    else:
-        raise ValueError(f"fmt must be 'pt2' or 'onnx', got {fmt!r}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise ValueError(f"cannot write out {path}: {exc.strerror or exc}") from exc
+    tmp = Path(tmp_name)
+    step = RefineStep(net).eval()
+    inputs = example_inputs(net, batch)
+    B = torch.export.Dim("batch", min=1, max=4096)
+    dynamic = ({0: B}, {0: B}, {0: B}, {0: B}, {0: B})
+    try:
+        if fmt == "pt2":
+            with torch.no_grad():
+                program = torch.export.export(step, inputs, dynamic_shapes=dynamic)
+            torch.export.save(program, tmp)
+        else:
+            torch.onnx.export(
+                step, inputs, str(tmp), dynamo=True, dynamic_shapes=dynamic,
+                input_names=["obs", "prior", "R", "t", "s"], output_names=["R_out", "t_out", "s_out"],
+            )  # fmt: skip
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise ValueError(f"cannot write out {path}: {exc.strerror or exc}") from exc
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

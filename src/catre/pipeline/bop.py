@@ -74,7 +74,7 @@ from ..eval.bop import symmetry_transforms
 from ..eval.bop_protocol import BOP_ERRORS, BopObjectModel, BopReport, evaluate_image
 from ..eval.pose import add, add_summary, adds
 from ..geometry.symmetry import CATEGORIES
-from ..refiner import FrameRefiner, Refiner
+from ..refiner import FrameRefiner, IcpFinish, Refiner
 from ..viz.draw import save_annotated
 from .loop import frames_without_init, run_frames, vis_path
 from .refine import FrameOutcome, RefineReport, refine_inits
@@ -198,7 +198,7 @@ class _BopRun:
         rep = self.rep
         rep.done += 1
         rep.t_refine += res.seconds
-        rep.n_obj += int(sum(bool(s) for s in res.mask_source))
+        rep.n_obj += len(f.objects)  # as the NOCS run counts: every init, a failed one too
         scene_id, im_id = (int(x) for x in f.frame_id.split("/"))
         for j, o in enumerate(f.objects):
             x = self.rows_in[o.index]
@@ -209,6 +209,7 @@ class _BopRun:
                 t = box_to_model_translation(R, t_box, self.infos[x.obj_id].center) * 1e3  # m -> mm
                 self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, R, t, res.seconds)
             else:  # not refined: the init, bit for bit
+                rep.failed.append(f"{f.frame_id}, obj_id {x.obj_id} (init row {o.index}): {res.errors[j]}")
                 self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
             self.objects[o.index] = _object_entry(o.index, scene_id, im_id, x, res, j, ok)
         if len(rep.vis) < self.vis:
@@ -240,6 +241,19 @@ def _object_entry(
         "refined_size_m": [float(v) for v in res.final[2][j]] if ok else None,
         "n_points": int(res.n_valid[j]),
         "fit": float(res.fit[j]) if ok else None,
+        "icp_finish": _icp_entry(res.icp, j) if ok and res.icp is not None else None,
+    }
+
+
+def _icp_entry(icp: IcpFinish, j: int) -> dict[str, Any]:
+    """What the ICP finish did to object ``j``: kept or not, how far it turned (degrees) and moved
+    (mm) the estimate, the fit scores before and after."""
+    return {
+        "kept": bool(icp.kept[j]),
+        "rot_deg": float(icp.rot_deg[j]),
+        "trans_mm": float(icp.trans_mm[j]),
+        "fit_before": float(icp.fit_before[j]),
+        "fit_icp": float(icp.fit_icp[j]),
     }
 
 
@@ -284,6 +298,20 @@ def _bop_info(
     }
 
 
+def _check_mm(init: str | os.PathLike[str], rows: Sequence[BopEstimate]) -> None:
+    """Refuse a CSV whose translations are not in millimetres: objects a median of less than 10 mm
+    in front of the camera are metres read as mm (a camera sees nothing that close), and refining
+    from there would report wrong poses as refined."""
+    if not rows:
+        return
+    z = float(np.median([e.t[2] for e in rows]))
+    if z < 10.0:
+        raise ValueError(
+            f"{init}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "
+            "CSVs hold t in mm (multiply by 1000)"
+        )
+
+
 def refine_bop(
     data: str | os.PathLike[str],
     models: str | os.PathLike[str],
@@ -319,6 +347,7 @@ def refine_bop(
     infos = load_models_info(models_dir / "models_info.json")
     names = parse_categories(categories, list(infos))
     frames, rows_in = read_bop_inits(init, infos, names)
+    _check_mm(init, rows_in)
     priors = _bop_priors(refiner, prior, models_dir, infos, {e.obj_id for e in rows_in}, names)
     out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,

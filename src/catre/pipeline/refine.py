@@ -38,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ..baselines import IcpRefiner, NoRefiner
+from ..checks import check_pose
 from ..data.formats.nocs import list_frames, read_frame
 from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
 from ..data.inits.sources import (
@@ -54,7 +55,7 @@ from ..data.types import Frame, ObjectAnnotation
 from ..geometry.boxes import mask_box
 from ..model.catre import CATRE
 from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
-from ..refiner import FrameRefiner, FrameRefineResult, RefineOptions, Refiner, get_options
+from ..refiner import FrameRefiner, FrameRefineResult, IcpFinish, RefineOptions, Refiner, get_options
 from ..viz.draw import save_annotated
 from .loop import frames_without_init, run_frames, vis_path
 
@@ -158,6 +159,8 @@ class FrameOutcome:
         n_valid: (B,) observed points before resampling; seconds: observation + refinement time.
         fit: (B,) fit score of each refined pose, NaN where not refined.
         result: the :class:`~catre.refiner.FrameRefineResult`, None for "no refinement".
+        icp: the instance-level ICP finish per object (:class:`~catre.refiner.IcpFinish`), None
+            when it did not run.
     """
 
     init: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -173,6 +176,7 @@ class FrameOutcome:
     notes: list[str] = field(default_factory=list)
     result: FrameRefineResult | None = None
     fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    icp: IcpFinish | None = None
 
 
 def refine_inits(
@@ -202,14 +206,18 @@ def refine_inits(
         raise ValueError(f"frame {inits.frame_id}: {refiner.name} needs the frame's depth and masks")
     tic = time.perf_counter()
     masks, how, gids, notes = init_masks(inits, frame, exclusive)
-    has = np.array([h is not None for h in how], dtype=bool)
+    unusable = _unusable_inits(init)
+    has = np.array([h is not None and i not in unusable for i, h in enumerate(how)], dtype=bool)
     sel = np.flatnonzero(has)
     ok = np.zeros(B, dtype=bool)
     errors = [f"no mask: the init carries none and no visible gt instance of class id {o.class_id} "
               f"({o.category}) matches it" for o in objs]  # fmt: skip
     reasons = [FailReason.NO_MASK.value] * B
+    for i, why in unusable.items():  # one bad init is reported; the frame's others are refined
+        errors[i], reasons[i] = f"unusable init: {why}", FailReason.BAD_INIT.value
     n_valid = np.zeros(B, dtype=np.int64)
     fit = np.full(B, np.nan)
+    icp = None
     hist: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [init]
     out = None
     if len(sel):
@@ -232,6 +240,7 @@ def refine_inits(
             reasons[i] = "" if out.ok[k] else _reason(out, k)
         n_valid[sel] = out.n_valid
         fit[sel] = out.fit
+        icp = None if out.icp is None else out.icp.take(sel, B)
         hist += _refined_history(init, sel, out)
     else:
         hist.append(init)
@@ -250,7 +259,20 @@ def refine_inits(
         notes,
         out,
         fit,
+        icp,
     )
+
+
+def _unusable_inits(init: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[int, str]:
+    """``{object index: why}`` of the inits that are no pose (:func:`catre.checks.check_pose`: a
+    size of 9 m, a translation in mm, a reflection), each checked on its own."""
+    bad = {}
+    for i in range(len(init[0])):
+        try:
+            check_pose(init[0][i], init[1][i], init[2][i])
+        except ValueError as exc:
+            bad[i] = str(exc)
+    return bad
 
 
 def _unrefined(
@@ -303,6 +325,7 @@ class RefineReport:
         iters, device, precision: the settings used.
         notes: distinct notes (e.g. inits naming instances the frame does not have).
         resumed: frames whose results an earlier run had written (kept, counted in ``done``).
+        failed: one ``"frame id, object k: why"`` line per object not refined.
     """
 
     method: str
@@ -322,6 +345,7 @@ class RefineReport:
     notes: list[str] = field(default_factory=list)
     vis: list[Path] = field(default_factory=list)
     resumed: int = 0
+    failed: list[str] = field(default_factory=list)
 
     @property
     def objects_per_s(self) -> float:
@@ -467,6 +491,7 @@ class _NocsRun:
         if not isinstance(self.refiner, NoRefiner):
             rep.n_obj += len(res.ok)
             rep.n_failed += int((~res.ok).sum())
+            rep.failed += [f"{f.frame_id}, object {k}: {res.errors[k]}" for k in np.flatnonzero(~res.ok)]
         if len(rep.vis) < self.vis and frame is not None:
             rep.vis.append(save_annotated(
                 vis_path(self.out_dir, f.frame_id), frame.color, frame.intrinsics,

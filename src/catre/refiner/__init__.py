@@ -13,7 +13,7 @@ from .catre import Refiner, native_bf16
 from .frame import FrameRefiner, ObservedBatch
 from .inputs import MIN_POINTS, POOL_POINTS, ArrayLike, prepare_points, prepare_prior
 from .options import PRESETS, Precision, RefineOptions, get_options
-from .results import FrameRefineResult, RefineResult
+from .results import FrameRefineResult, IcpFinish, RefineResult
 
 __all__ = [
     "MIN_POINTS",
@@ -22,6 +22,7 @@ __all__ = [
     "ArrayLike",
     "FrameRefineResult",
     "FrameRefiner",
+    "IcpFinish",
     "ObservedBatch",
     "Precision",
     "RefineOptions",

@@ -7,6 +7,7 @@ instance); nothing is changed afterwards, so one refiner can serve several threa
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from functools import cache
@@ -18,15 +19,16 @@ import torch
 from ..checks import check_device, check_pose
 from ..data.priors import instance_prior
 from ..geometry.fit import fit_score
+from ..geometry.icp import require_open3d
 from ..model.catre import CATRE, Pose, auto_chunk, bf16_copy
 from ..model.checkpoint import load_checkpoint, load_official
 from ..model.config import CatreConfig, get_config
 from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
 from .frame import FrameRefiner, ObservedBatch
 from .inputs import ArrayLike, as_clouds, prepare_points
-from .loop import draw_clouds, gate, run_iterations
+from .loop import draw_clouds, gate, icp_finish, run_iterations
 from .options import RefineOptions, get_options
-from .results import RefineResult
+from .results import IcpFinish, RefineResult
 
 __all__ = ["Refiner", "native_bf16"]
 
@@ -101,11 +103,19 @@ class Refiner(FrameRefiner):
             resolved["precision"] = "bf16" if native_bf16(self.device) else "fp32"
         if opts.chunk_size is None:  # objects are independent: small chunks keep activations in cache
             resolved["chunk_size"] = auto_chunk(self.model.config)
+        if opts.icp_finish is not None and not self.model.config.instance:
+            resolved["icp_finish"] = None  # no model to align at the category level
         self.options: RefineOptions = opts.replace(**resolved) if resolved else opts
         if self.options.rot_iters and self.instance:
             raise ValueError("rot_iters: an instance-level refiner has no categories to hold")
         if priors is not None and self.instance:
             raise ValueError("priors: category priors do not apply to an instance-level refiner")
+        if self.options.icp_finish is not None:
+            try:
+                require_open3d()
+            except ValueError as exc:
+                raise ValueError(f"icp_finish: {exc}; or turn the finish off (icp_finish=None, "
+                                 "catre refine --no-icp-finish)") from None  # fmt: skip
         self.priors = None if priors is None else dict(priors)
         self.entry = entry
         # bf16 runs a bf16 copy of the network: weights are cast once, not on every call as
@@ -239,7 +249,8 @@ class Refiner(FrameRefiner):
     def refine_observed(self, batch: ObservedBatch, iters: int) -> RefineResult:
         """A frame's observed objects (:meth:`refine_frame`): the rotation hold by category, the
         extra draws from each object's whole cloud, the init in the gate where ``batch`` allows."""
-        pool = batch.pool() if batch.pool is not None and self.options.draws > 1 else None
+        wants_pool = self.options.draws > 1 or self.options.icp_finish is not None
+        pool = batch.pool() if batch.pool is not None and wants_pool else None
         return self._refine(
             batch.points,
             batch.prior,
@@ -294,7 +305,12 @@ class Refiner(FrameRefiner):
             obs = prepare_points(points, len(R0), single, self.n_obs, self.seed)
             pri = surf = self.prepare_prior(prior, len(R0))
         B = len(R0)
-        clouds = pool if pool is not None else (as_clouds(points, B, single) if opts.draws > 1 else [])
+        finishing = self.instance and opts.icp_finish is not None
+        clouds = (
+            pool
+            if pool is not None
+            else (as_clouds(points, B, single) if opts.draws > 1 or finishing else [])
+        )
         draws = draw_clouds(obs, [np.asarray(c, np.float32) for c in clouds], opts.draws, self.seed)
         hist, ran = run_iterations(
             self.iterate,
@@ -317,13 +333,23 @@ class Refiner(FrameRefiner):
             fits, hist, (R0, t0, s0), lambda b: fit_score(obs[b], surf[b], R0[b], t0[b], s0[b]), gated
         )
         hist_R, hist_t, hist_s = hist
+        icp = None
+        if self.instance and opts.icp_finish is not None:
+            model = (models - centre[:, None]) / size[:, None]
+            last = (hist_R[-1], hist_t[-1], s0)
+            hist_R[-1], hist_t[-1], fit, icp = icp_finish(
+                obs, model, surf, last, fit, opts.icp_finish, [np.asarray(c, np.float64) for c in clouds]
+            )
+            if single:
+                icp = IcpFinish(*(x[0] for x in dataclasses.astuple(icp)))
         if self.instance:
             hist_t = hist_t - np.einsum("kbij,bj->kbi", hist_R, centre)  # box centre -> model origin
             hist_s = np.broadcast_to(size.astype(np.float32), hist_s.shape)
         pick = (lambda x: x[0]) if single else (lambda x: x)
         history = [(pick(hist_R[k]), pick(hist_t[k]), pick(hist_s[k])) for k in range(iters)]
         R_out, t_out, s_out = history[-1]
-        return RefineResult(R_out, t_out, s_out, history, fit[0] if single else fit, self.options, pick(ran))
+        fit_out = fit[0] if single else fit
+        return RefineResult(R_out, t_out, s_out, history, fit_out, self.options, pick(ran), icp)
 
     def _rot_until(self, cats: list[str] | None, iters: int, first_iter: int = 0) -> np.ndarray | None:
         """``(B,)`` int: how many of these ``iters`` iterations (after ``first_iter`` already run)

@@ -271,6 +271,7 @@ class FrameRefiner(abc.ABC):
 
         hist = [np.broadcast_to(x.astype(np.float32), (iters, *x.shape)).copy() for x in (R0, t0, s0)]
         fit = np.full(B, np.nan)
+        icp = None
         idx = np.flatnonzero(ok)
         if len(idx):
             batch = ObservedBatch(
@@ -293,6 +294,7 @@ class FrameRefiner(abc.ABC):
             else:
                 out = self.refine_observed(batch, iters)
             fit[idx] = self._keep_refined(out, idx, iters, hist, ok, errors, reasons)
+            icp = None if out.icp is None else out.icp.take(idx, B)
         history = [(hist[0][k], hist[1][k], hist[2][k]) for k in range(iters)]
         n_valid = np.where(ok, obs.n_valid, 0)
         init = (R0.astype(np.float32), t0.astype(np.float32), s0.astype(np.float32))
@@ -307,6 +309,7 @@ class FrameRefiner(abc.ABC):
             reasons,
             fit,
             getattr(out, "options", None) if len(idx) else None,
+            icp,
         )
 
     def _empty_result(self, iters: int) -> FrameRefineResult:
@@ -423,4 +426,5 @@ class FrameRefiner(abc.ABC):
                 again = observe(idx, R, t, s_new)
                 points = np.where(again.ok[:, None, None], again.points, points)
         Rf, tf, sf = history[-1]
-        return RefineResult(Rf, tf, sf, history, out.fit, out.options)  # the last call's fit: on these points
+        # the last call's fit (on these points) and ICP finish
+        return RefineResult(Rf, tf, sf, history, out.fit, out.options, icp=out.icp)

@@ -5,7 +5,8 @@ fit gate (DESIGN.md §3; the draws, the hold and the gate are catre's additions,
 One iteration runs the network on ``D`` point draws of every object (``D = 1``: the paper's),
 takes the mean of their outputs (rotation: the chordal mean), keeps a held rotation, and moves
 on from that pose. The fit gate then picks, per object, the estimate that explains the observation
-best among the iterations (and optionally the init).
+best among the iterations (and optionally the init). At the instance level, an ICP finish
+(:func:`icp_finish`) may then align the object's own model with the observation.
 """
 
 from __future__ import annotations
@@ -17,10 +18,13 @@ import numpy as np
 import torch
 
 from ..data.observation import sample_points
-from ..geometry.rotations import geodesic_angle_torch, mean_rotation_torch
+from ..geometry.fit import fit_score
+from ..geometry.icp import icp_refine
+from ..geometry.rotations import geodesic_angle, geodesic_angle_torch, mean_rotation_torch
 from ..model.catre import Pose
+from .results import IcpFinish
 
-__all__ = ["converged", "draw_clouds", "gate", "run_iterations"]
+__all__ = ["converged", "draw_clouds", "gate", "icp_finish", "run_iterations"]
 
 #: ``iterate(obs (D * B, N_o, 3), prior (B, N_p, 3), pose, iters) -> [Pose] * iters``, tensors on the
 #: device (D point draws of each object, draw-major: :func:`catre.model.catre.focalize`)
@@ -186,3 +190,51 @@ def gate(
     if with_init:
         keep = keep[1:]
     return (*(h[keep, cols] for h in hist), fits[keep[-1], cols])
+
+
+def icp_finish(
+    obs: np.ndarray,
+    model: np.ndarray,
+    surf: np.ndarray,
+    pose: tuple[np.ndarray, np.ndarray, np.ndarray],
+    fit: np.ndarray,
+    max_distance: float,
+    clouds: Sequence[np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, IcpFinish]:
+    """The instance-level ICP finish: rigid point-to-point ICP (:func:`catre.geometry.icp.icp_refine`,
+    the observed points matched to the model) from the refined pose, kept per object only where its
+    pose fits the observation at least as well (the fit gate's rule: a worse fit is never returned).
+
+    Args:
+        obs: (B, N_o, 3) observed points, camera frame, metres.
+        model: (B, M, 3) each object's model points about its box centre, divided by its box size.
+        surf: (B, K, 3) the model surface points the fit is scored on (same normalisation).
+        pose: the refined ``R (B, 3, 3)``, box-centre ``t (B, 3)`` and box size ``s (B, 3)``.
+        fit: (B,) the refined poses' fit scores (NaN: not refined, left alone).
+        max_distance: the correspondence cut-off as a fraction of the box diagonal.
+        clouds: B whole observed clouds ``(N_b, 3)`` that ICP aligns (more points than ``obs``);
+            None: ``obs``. The fit is scored on ``obs`` either way, as the iterations' is.
+
+    Returns:
+        ``(R (B, 3, 3), t (B, 3), fit (B,), IcpFinish)`` float32 poses, ICP's where kept.
+    """
+    R, t, s = (np.asarray(x, np.float64) for x in pose)
+    B = len(R)
+    R_icp, t_icp = R.copy(), t.copy()
+    tried = np.isfinite(fit)
+    if clouds is not None:
+        tried &= np.array([len(c) >= 3 for c in clouds])  # ICP needs three points
+    for b in np.flatnonzero(tried):
+        src = obs[b] if clouds is None else clouds[b]
+        out = icp_refine(src, model[b], R[b], t[b], s[b], "point", "scene-to-prior", max_distance)
+        R_icp[b], t_icp[b] = out.R, out.t
+    fit_icp = np.full(B, np.nan)
+    if tried.any():
+        fit_icp[tried] = fit_score(obs[tried], surf[tried], R_icp[tried], t_icp[tried], s[tried])
+    kept = tried & np.isfinite(fit_icp) & (fit_icp >= np.where(np.isfinite(fit), fit, np.inf))
+    rot = np.where(tried, np.degrees(geodesic_angle(R_icp, R)), np.nan)
+    trans = np.where(tried, 1000.0 * np.linalg.norm(t_icp - t, axis=1), np.nan)
+    R_out = np.where(kept[:, None, None], R_icp, R).astype(np.float32)
+    t_out = np.where(kept[:, None], t_icp, t).astype(np.float32)
+    fit_out = np.where(kept, fit_icp, fit)
+    return R_out, t_out, fit_out, IcpFinish(kept, rot, trans, np.asarray(fit, np.float64), fit_icp)

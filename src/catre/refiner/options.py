@@ -46,6 +46,16 @@ def _check_rot_iters(value: Any) -> Mapping[str, int] | None:
     )
 
 
+def _check_icp_finish(value: Any) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
+        raise ValueError(
+            f"icp_finish must be a fraction of the box diagonal in (0, 1) or None, got {value!r}"
+        )
+    return float(value)
+
+
 def _check_early_exit(value: Any) -> tuple[float, float] | None:
     if value is None:
         return None
@@ -88,6 +98,11 @@ class RefineOptions:
             by less than ``degrees`` and moved its centre and changed its size each by less than
             ``fraction`` of its box diagonal (its later iterations repeat that pose); None: every
             object runs every iteration (the paper's).
+        icp_finish: instance level: after the last iteration, rigid point-to-point ICP of the
+            object's own model against the observed points (Open3D), with this correspondence
+            cut-off as a fraction of the model's box diagonal; its pose is kept only where it fits
+            at least as well (:func:`catre.refiner.loop.icp_finish`). None: off (the paper's). A
+            category-level refiner has no model to align: its options resolve it to None.
     """
 
     iters: int | None = None
@@ -102,6 +117,7 @@ class RefineOptions:
     seed: int = 0
     compile: bool = False
     early_exit: tuple[float, float] | None = None
+    icp_finish: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("fit_gate", "gate_init", "recrop", "remove_plane", "compile"):
@@ -117,6 +133,7 @@ class RefineOptions:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         object.__setattr__(self, "rot_iters", _check_rot_iters(self.rot_iters))
         object.__setattr__(self, "early_exit", _check_early_exit(self.early_exit))
+        object.__setattr__(self, "icp_finish", _check_icp_finish(self.icp_finish))
         # the incompatible pairs, each refused here and nowhere else
         if self.gate_init and not self.fit_gate:
             raise ValueError("gate_init: the init competes in the fit gate; it needs fit_gate=True")
@@ -159,14 +176,16 @@ def _from_dict(values: dict[str, Any]) -> RefineOptions:
 #: docs/experiments/early_exit.md). ``track``: the tracker's, one iteration per frame (as the
 #: paper tracks), whose init is the previous estimate and competes in the gate
 #: (docs/experiments/tracking.md). Every preset but ``paper`` runs bf16
-#: where the device computes it natively (``precision="auto"``).
+#: where the device computes it natively (``precision="auto"``) and, at the instance level,
+#: finishes with ICP (``icp_finish``; docs/experiments/instance_level.md).
 EARLY_EXIT: tuple[float, float] = (3.0, 0.03)
+ICP_FINISH: float = 0.1
 PRESETS: Mapping[str, RefineOptions] = MappingProxyType(
     {
         "paper": RefineOptions(fit_gate=False),
-        "refine": RefineOptions(draws=4, rot_iters=None, precision="auto"),
-        "fast": RefineOptions(early_exit=EARLY_EXIT, precision="auto"),
-        "track": RefineOptions(iters=1, gate_init=True, precision="auto"),
+        "refine": RefineOptions(draws=4, rot_iters=None, precision="auto", icp_finish=ICP_FINISH),
+        "fast": RefineOptions(early_exit=EARLY_EXIT, precision="auto", icp_finish=ICP_FINISH),
+        "track": RefineOptions(iters=1, gate_init=True, precision="auto", icp_finish=ICP_FINISH),
     }
 )
 

@@ -10,7 +10,36 @@ import numpy as np
 from ..data.observation import FailReason
 from .options import RefineOptions
 
-__all__ = ["FrameRefineResult", "RefineResult"]
+__all__ = ["FrameRefineResult", "IcpFinish", "RefineResult"]
+
+
+@dataclass(frozen=True)
+class IcpFinish:
+    """What the instance-level ICP finish (``RefineOptions.icp_finish``) did, per object: ``(B,)``
+    arrays (NaN / False for objects it did not try: not refined).
+
+    Attributes:
+        kept: ICP's pose is the result (it fits the observation at least as well as CATRE's).
+        rot_deg: how far ICP turned the object from CATRE's estimate (kept or not).
+        trans_mm: how far ICP moved the object's box centre (kept or not).
+        fit_before: the fit score of CATRE's estimate; fit_icp: that of ICP's.
+    """
+
+    kept: np.ndarray
+    rot_deg: np.ndarray
+    trans_mm: np.ndarray
+    fit_before: np.ndarray
+    fit_icp: np.ndarray
+
+    def take(self, sel: np.ndarray, n: int) -> IcpFinish:
+        """The same for ``n`` objects of which these are ``sel`` (integer indices); the others
+        untried (a frame's failed objects)."""
+        out = []
+        for x in (self.kept, self.rot_deg, self.trans_mm, self.fit_before, self.fit_icp):
+            full = np.zeros(n, bool) if x.dtype == bool else np.full(n, np.nan)
+            full[sel] = x
+            out.append(full)
+        return IcpFinish(*out)
 
 
 @dataclass
@@ -23,7 +52,9 @@ class RefineResult:
     (:func:`catre.geometry.fit.fit_score`): high when the refinement explains the observation;
     ``options``: the :class:`~catre.refiner.options.RefineOptions` used (None for the baselines);
     ``iters_run``: ``(B,)`` int (or an int) the network iterations each object ran, fewer than
-    ``len(history)`` where ``early_exit`` stopped it (None for the baselines).
+    ``len(history)`` where ``early_exit`` stopped it (None for the baselines); ``icp``: what the
+    instance-level ICP finish did (:class:`IcpFinish`; None when it did not run), whose kept poses
+    are the result and the last history entry.
     """
 
     R: np.ndarray
@@ -33,6 +64,7 @@ class RefineResult:
     fit: np.ndarray | float = float("nan")
     options: RefineOptions | None = None
     iters_run: np.ndarray | int | None = None
+    icp: IcpFinish | None = None
 
     def __len__(self) -> int:
         return 1 if self.R.ndim == 2 else len(self.R)
@@ -60,6 +92,8 @@ class FrameRefineResult:
         fit: (B,) the fit score of each refined pose (:attr:`RefineResult.fit`), NaN where
             ``ok`` is False.
         options: the :class:`~catre.refiner.options.RefineOptions` used (None for the baselines).
+        icp: the instance-level ICP finish, one entry per object (:class:`IcpFinish`), None when
+            it did not run.
     """
 
     R: np.ndarray
@@ -74,6 +108,7 @@ class FrameRefineResult:
     reasons: list[FailReason | None] = field(default_factory=list)
     fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
     options: RefineOptions | None = None
+    icp: IcpFinish | None = None
 
     def __len__(self) -> int:
         return len(self.R)

@@ -65,15 +65,33 @@ def _load_id_json(path: Path) -> dict[int, Any]:
     d = load_json(path, "BOP file")
     if not isinstance(d, Mapping):
         raise ValueError(f"{path}: expected a JSON object keyed by ids, got {type(d).__name__}")
-    try:
-        return {int(k): v for k, v in d.items()}
-    except ValueError:
-        raise ValueError(f"{path}: keys must be integer ids, got {sorted(d)[:5]}") from None
+    bad = [k for k in d if not (k.isascii() and k.isdigit() and len(k) <= 18)]  # int() takes "1_0", "٣"
+    if bad:
+        raise ValueError(f"{path}: keys must be integer ids, got {sorted(bad)[:5]}")
+    return {int(k): v for k, v in d.items()}
+
+
+def _lists_by_image(d: dict[int, Any], path: Path) -> dict[int, list[Any]]:
+    """``{im_id: [entry, ...]}`` of scene_gt / scene_gt_info, each entry an object."""
+    for im, lst in d.items():
+        if not isinstance(lst, list) or not all(isinstance(e, Mapping) for e in lst):
+            raise ValueError(f"{path}: image {im} must map to a list of objects, got {str(lst)[:60]}")
+    return d
+
+
+def _whole_numbers(v: Any, n: int, where: str) -> list[int]:
+    a = _floats(v, n, where)
+    if not np.all(a == np.round(a)) or np.abs(a).max() > 2**31:
+        raise ValueError(f"{where}: expected {n} whole numbers, got {a.tolist()}")
+    return [int(x) for x in a]
 
 
 def _floats(v: Any, n: int, where: str) -> np.ndarray:
     try:
-        a = np.asarray(v, dtype=np.float64).reshape(-1)
+        a = np.asarray(v)
+        if a.dtype.kind not in "iuf":  # "1" or true would be cast to a number
+            raise TypeError(f"got {str(v)[:60]}")
+        a = a.astype(np.float64).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{where}: expected {n} numbers: {exc}") from exc
     if a.size != n:
@@ -132,6 +150,9 @@ def load_models_info(path: str | os.PathLike[str]) -> dict[int, BopModelInfo]:
         diameter = float(_floats([d["diameter"]], 1, f"{where} diameter")[0]) * _MM
         if not np.all(size > 0) or not diameter > 0:
             raise ValueError(f"{where}: size and diameter must be positive")
+        for key in ("symmetries_discrete", "symmetries_continuous"):
+            if not isinstance(d.get(key, []), list):
+                raise ValueError(f"{where}: {key} must be a list")
         disc = [
             _floats(s, 16, f"{where} symmetries_discrete[{i}]").reshape(4, 4)
             for i, s in enumerate(d.get("symmetries_discrete", []))
@@ -320,15 +341,18 @@ def read_bop_scene(scene_dir: str | os.PathLike[str]) -> BopScene:
         raise FileNotFoundError(f"BOP scene directory not found: {d}")
     cam_p = d / "scene_camera.json"
     camera = _load_id_json(cam_p)
+    for im, cam in camera.items():
+        if not isinstance(cam, Mapping):
+            raise ValueError(f"{cam_p}: image {im} must map to an object, got {str(cam)[:60]}")
     gt: dict[int, list[dict[str, Any]]] = {}
     gt_p = d / "scene_gt.json"
     if gt_p.is_file():
-        gt = _load_id_json(gt_p)
+        gt = _lists_by_image(_load_id_json(gt_p), gt_p)
         extra_ids = sorted(set(gt) - set(camera))
         if extra_ids:
             raise ValueError(f"{gt_p}: images {extra_ids[:5]} have no entry in {cam_p}")
     info_p = d / "scene_gt_info.json"
-    gt_info = _load_id_json(info_p) if info_p.is_file() else None
+    gt_info = _lists_by_image(_load_id_json(info_p), info_p) if info_p.is_file() else None
     if gt_info is not None:
         for im, lst in gt.items():
             n_info = len(gt_info.get(im, []))
@@ -386,7 +410,8 @@ def read_bop_gt(scene: BopScene, im_id: int) -> list[BopGtPose]:
         t = _floats(e["cam_t_m2c"], 3, f"{where} cam_t_m2c")
         vf = None
         if infos is not None and "visib_fract" in infos[g]:
-            vf = float(_floats([infos[g]["visib_fract"]], 1, f"{where} visib_fract")[0])
+            where_info = f"{d / 'scene_gt_info.json'} image {im_id} gt {g}"
+            vf = float(_floats([infos[g]["visib_fract"]], 1, f"{where_info} visib_fract")[0])
         out.append(BopGtPose(g, check_id(e["obj_id"], f"{where} obj_id"), R, t, vf))
     return out
 
@@ -440,15 +465,18 @@ def read_bop_frame(
     if "cam_K" not in cam:
         raise ValueError(f"{where_cam}: missing cam_K")
     K = _floats(cam["cam_K"], 9, f"{where_cam} cam_K").reshape(3, 3)
-    ds = float(cam.get("depth_scale", 1.0))
-    if not (np.isfinite(ds) and ds > 0):
+    ds = float(_floats([cam.get("depth_scale", 1.0)], 1, f"{where_cam} depth_scale")[0])
+    if not ds > 0:
         raise ValueError(f"{where_cam}: depth_scale must be positive, got {ds}")
     depth_p = d / "depth" / f"{im_id:06d}.png"
     depth = load_depth(depth_p)
     if not np.any(depth):
         raise ValueError(f"depth image {depth_p} is zero everywhere (no measurement)")
     H, W = depth.shape
-    intr = Intrinsics.from_matrix(K, width=W, height=H)
+    try:
+        intr = Intrinsics.from_matrix(K, width=W, height=H)
+    except ValueError as exc:  # a zero focal length, a skew, ...
+        raise ValueError(f"{where_cam} cam_K: {exc}") from None
 
     gt_list = sc.gt.get(im_id, [])
     infos = sc.gt_info.get(im_id) if sc.gt_info is not None else None
@@ -491,11 +519,12 @@ def read_bop_frame(
         }
         if infos is not None:
             gi = infos[g]
+            where_info = f"{d / 'scene_gt_info.json'} image {im_id} gt {g}"
             if "bbox_visib" in gi:
-                x, y, w, h = (int(v) for v in gi["bbox_visib"])
+                x, y, w, h = _whole_numbers(gi["bbox_visib"], 4, f"{where_info} bbox_visib")
                 bbox = (y, x, y + h, x + w)
             if "visib_fract" in gi:
-                extra["visib_fract"] = float(gi["visib_fract"])
+                extra["visib_fract"] = float(_floats([gi["visib_fract"]], 1, f"{where_info} visib_fract")[0])
         objects.append(
             ObjectAnnotation(
                 inst_id=g,

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ...checks import check_rotations
-from ..io import load_json
+from ..io import atomic_write_text, load_json
 
 __all__ = [
     "BOP_CSV_HEADER",
@@ -84,10 +84,11 @@ class BopTarget:
 
 
 def _parse_int(text: str, name: str, where: str) -> int:
-    try:
-        v = int(text.strip())
-    except ValueError:
-        raise ValueError(f"{where}: {name} must be an integer, got {text.strip()!r}") from None
+    s = text.strip()
+    digits = s[1:] if s[:1] == "-" else s
+    if not (digits.isascii() and digits.isdigit() and len(digits) <= 18):  # "1e3", "٣", 10**30: not ids
+        raise ValueError(f"{where}: {name} must be an integer, got {s[:40]!r}")
+    v = int(s)
     if v < 0:
         raise ValueError(f"{where}: {name} must be >= 0, got {v}")
     return v
@@ -125,9 +126,11 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
     if not p.is_file():
         raise FileNotFoundError(f"BOP results file not found: {p}")
     try:
-        lines = p.read_text().splitlines()
+        lines = p.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError as exc:
         raise ValueError(f"{p} is not a text file: {exc}") from exc
+    except OSError as exc:
+        raise ValueError(f"BOP results file {p} cannot be read: {exc.strerror or exc}") from exc
     if not lines or [c.strip() for c in lines[0].split(",")] != _COLUMNS:
         got = lines[0][:80] if lines else "an empty file"
         raise ValueError(f"{p} line 1: expected the header {BOP_CSV_HEADER!r}, got {got!r}")
@@ -168,7 +171,8 @@ def write_bop_results(path: str | os.PathLike[str], estimates: Iterable[BopEstim
 
     Raises:
         ValueError: an estimate with NaN/inf, a non-rotation ``R``, negative ids or a bad time
-            (nothing is written then).
+            (nothing is written then), or ``path`` cannot be written (naming it; the write is
+            atomic, :func:`catre.data.io.atomic_write_text`).
     """
     rows = [BOP_CSV_HEADER]
     for i, e in enumerate(estimates):
@@ -185,12 +189,7 @@ def write_bop_results(path: str | os.PathLike[str], estimates: Iterable[BopEstim
         rows.append(
             f"{int(e.scene_id)},{int(e.im_id)},{int(e.obj_id)},{_num(e.score)},{R},{t},{_num(e.time)}"
         )
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text("\n".join(rows) + "\n")
-    tmp.replace(p)  # a crash never leaves a half-written results file
-    return p
+    return atomic_write_text(path, "\n".join(rows) + "\n")  # never a half-written results file
 
 
 def group_by_image(estimates: Iterable[BopEstimate]) -> dict[tuple[int, int], list[int]]:

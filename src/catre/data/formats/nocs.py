@@ -12,7 +12,6 @@ has no pixels, an unknown class id) skip that object and are counted in a
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Mapping
@@ -21,11 +20,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ...checks import as_finite_array, as_whole_array, check_rotations
+from ...checks import as_finite_array, as_real_array, as_whole_array, check_id, check_rotations
 from ...geometry.symmetry import CATEGORIES
 from ..camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
 from ..depth import load_depth, read_image
-from ..io import load_pickle, natural_key
+from ..io import load_json, load_pickle, natural_key
 from ..types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [
@@ -126,22 +125,26 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
         raise ValueError(f"label file {p} holds a {type(raw).__name__}, expected a dict")
     missing = [k for k in _LABEL_REQUIRED if k not in raw]
     if missing:
-        raise ValueError(f"label file {p} lacks the keys {missing} (has {sorted(raw)})")
+        raise ValueError(f"label file {p} lacks the keys {missing} (has {sorted(map(str, raw))})")
+    name = f"label file {p}: {{}}".format
     try:
-        ids = as_whole_array(raw["instance_ids"], f"label file {p}: instance_ids").reshape(-1)
+        ids = as_whole_array(raw["instance_ids"], name("instance_ids")).reshape(-1)
         n = len(ids)
+        # real numbers only (a complex or string array is refused, not cast); NaN is refused per object
         out: dict[str, Any] = {
             "instance_ids": ids,
-            "class_ids": as_whole_array(raw["class_ids"], f"label file {p}: class_ids").reshape(n),
-            "rotations": np.asarray(raw["rotations"], dtype=np.float64).reshape(n, 3, 3),
-            "translations": np.asarray(raw["translations"], dtype=np.float64).reshape(n, 3),
-            "scales": np.asarray(raw["scales"], dtype=np.float64).reshape(n),
+            "class_ids": as_whole_array(raw["class_ids"], name("class_ids")).reshape(n),
+            "rotations": as_real_array(raw["rotations"], name("rotations")).reshape(n, 3, 3),
+            "translations": as_real_array(raw["translations"], name("translations")).reshape(n, 3),
+            "scales": as_real_array(raw["scales"], name("scales")).reshape(n),
         }
         size_key = "size" if "size" in raw else "sizes" if "sizes" in raw else None
         if size_key is not None:
-            out["size"] = np.asarray(raw[size_key], dtype=np.float64).reshape(n, 3)
-        if "bboxes" in raw:
-            out["bboxes"] = np.asarray(raw["bboxes"]).reshape(n, 4)
+            out["size"] = as_real_array(raw[size_key], name(size_key)).reshape(n, 3)
+        if "bboxes" in raw:  # pixel boxes: whole numbers (a NaN box has no pixels); int dtype kept
+            boxes = np.asarray(raw["bboxes"])
+            whole = as_whole_array(boxes, name("bboxes"))
+            out["bboxes"] = (boxes if boxes.dtype.kind in "iu" else whole).reshape(n, 4)
         if "handle_visibility" in raw:
             hv = np.asarray(raw["handle_visibility"]).reshape(n)
             if hv.dtype.kind not in "biu" or not np.isin(hv, (0, 1)).all():  # "no" would read as True
@@ -150,7 +153,10 @@ def read_label(path: str | os.PathLike[str]) -> dict[str, np.ndarray | list[Any]
                 )
             out["handle_visibility"] = hv.astype(bool)
         if "model_list" in raw:
-            models = [str(m) for m in raw["model_list"]]
+            ml = raw["model_list"]
+            if not isinstance(ml, list | tuple | np.ndarray) or not all(isinstance(m, str) for m in ml):
+                raise ValueError(f"label file {p}: model_list must be a list of model names")
+            models = [str(m) for m in ml]
             if len(models) != n:
                 raise ValueError(f"model_list has {len(models)} entries for {n} instances")
             out["model_list"] = models
@@ -177,17 +183,19 @@ def default_intrinsics(root: str | os.PathLike[str]) -> Intrinsics:
     r = Path(root)
     js = r / "intrinsics.json"
     if js.is_file():
+        d = load_json(js, "intrinsics file")
         try:
-            d = json.loads(js.read_text())
+            if not isinstance(d, Mapping):
+                raise TypeError(f"got a {type(d).__name__}")
             return Intrinsics(
                 float(d["fx"]),
                 float(d["fy"]),
                 float(d["cx"]),
                 float(d["cy"]),
-                int(d.get("width", 640)),
-                int(d.get("height", 480)),
+                check_id(d.get("width", 640), "width"),
+                check_id(d.get("height", 480), "height"),
             )
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             msg = f"{js}: expected a json object with fx, fy, cx, cy[, width, height]: {exc}"
             raise ValueError(msg) from exc
     for part in reversed(r.resolve().parts):
@@ -432,7 +440,7 @@ def read_instance_models(root: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     pts, scales = load_pickle(r / "obj_models.pkl"), load_pickle(r / "abs_scales.pkl")
     if not isinstance(pts, Mapping) or not isinstance(scales, Mapping):
         raise ValueError(f"{r}: obj_models.pkl and abs_scales.pkl must hold dicts keyed by model name")
-    missing = sorted(set(pts) - set(scales))
+    missing = sorted(map(str, set(pts) - set(scales)))
     if missing:
         raise ValueError(f"{r / 'abs_scales.pkl'}: no extents for model(s) {missing[:5]}")
     out = {}

@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from ...checks import ROTATION_ATOL, check_id
+from ...checks import ROTATION_ATOL, as_real_array, as_whole_array, check_id
 from ...geometry.boxes import mask_box
 from ...geometry.rotations import is_rotation
 from ...geometry.symmetry import CATEGORIES
@@ -40,6 +40,7 @@ from ..io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, 
 from ..types import ObjectAnnotation, ReadReport
 
 __all__ = [
+    "MAX_RLE_PIXELS",
     "ImageResult",
     "decode_rle",
     "encode_rle",
@@ -69,6 +70,9 @@ _DEFAULT_DTYPES: dict[str, np.dtype] = {
     "pred_RTs": np.dtype(np.float64),
     "pred_scales": np.dtype(np.float64),
 }
+#: Most pixels an RLE mask may have (4096 x 4096): a larger ``size`` is refused before decoding.
+MAX_RLE_PIXELS = 1 << 24
+
 _TAIL = {
     "class_ids": (),
     "bboxes": (4,),
@@ -127,12 +131,19 @@ def _category(class_id: int, where: str) -> str:
 
 
 def _array(d: Mapping[str, Any], key: str, n: int | None, where: str) -> np.ndarray:
-    """``d[key]`` as an array with the tail shape of its kind; ``n`` rows when given."""
-    tail = _TAIL[key.split("_", 1)[1]]
-    a = np.asarray(d[key])
+    """``d[key]`` as an array of real numbers (bools too for the handle flags) with the tail
+    shape of its kind; ``n`` rows when given. Values are checked per entry by the caller."""
+    kind = key.split("_", 1)[1]
+    tail = _TAIL[kind]
+    try:
+        a = np.asarray(d[key])
+    except (TypeError, ValueError) as exc:  # ragged
+        raise ValueError(f"{where}: {key} is not an array: {exc}") from None
     if a.size == 0:
         a = a.reshape((0, *tail))
-    if a.shape[1:] != tail or (n is not None and a.shape[0] != n):
+    if a.dtype.kind not in ("biuf" if kind == "handle_visibility" else "iuf"):
+        raise ValueError(f"{where}: {key} must hold real numbers, got dtype {a.dtype}")
+    if a.ndim != 1 + len(tail) or a.shape[1:] != tail or (n is not None and a.shape[0] != n):
         want = f"({n if n is not None else 'N'}{''.join(f', {x}' for x in tail)}{',' if not tail else ''})"
         raise ValueError(f"{where}: {key} has shape {a.shape}, expected {want}")
     return a
@@ -167,7 +178,7 @@ def _objects(
     for i in range(n):
         w = f"{where}: {prefix} entry {i}"
         try:
-            cls = int(ids[i])
+            cls = check_id(ids[i], f"{w}: {prefix}_class_ids")
             RT = np.asarray(RTs[i], dtype=np.float64)
             sc = np.asarray(scales[i], dtype=np.float64)
             if not (np.all(np.isfinite(RT)) and np.all(np.isfinite(sc))):
@@ -181,6 +192,13 @@ def _objects(
             if not np.all(size > 0):
                 raise ValueError(f"{w}: size {size.tolist()} must be positive")
             category = _category(cls, w)
+            # a NaN score or box would be copied through refine and refused only by the evaluation
+            if scores is not None and not np.isfinite(scores[i]):
+                raise ValueError(f"{w}: pred_scores is {scores[i]}, not a finite number")
+            if bboxes is not None and not np.all(np.isfinite(bboxes[i])):
+                raise ValueError(f"{w}: {prefix}_bboxes {bboxes[i].tolist()} contain NaN or inf")
+            if hv is not None and hv[i] not in (0, 1):  # 2 or -1 would read as True
+                raise ValueError(f"{w}: gt_handle_visibility must be 0 / 1, got {hv[i]}")
         except ValueError as exc:
             if report is None:
                 raise
@@ -208,7 +226,11 @@ def result_from_dict(
     d: Mapping[str, Any], source: str | os.PathLike[str] | None = None, report: ReadReport | None = None
 ) -> ImageResult:
     """Parse one results dict (see module doc). ``report``: skip invalid objects into it instead
-    of raising (skipped objects are then missing from a written-back file)."""
+    of raising (skipped objects are then missing from a written-back file).
+
+    Arrays must hold real numbers of the right shapes (a ``ValueError`` naming the key); per
+    object, a class id that is not a whole NOCS id, a NaN/inf pose, score or box, a handle flag
+    other than 0 / 1, or a pose that is not a scaled rotation is an invalid object."""
     src = Path(source) if source is not None else None
     where = str(src) if src is not None else "results dict"
     if not isinstance(d, Mapping):
@@ -329,28 +351,89 @@ def write_results_pkl(
 
 
 # ----------------------------------------------------------------------------- init JSON
-def decode_rle(seg: Mapping[str, Any], where: str = "segmentation") -> np.ndarray:
+def _compressed_counts(counts: bytes, where: str, total: int) -> list[int]:
+    """The run lengths of a COCO compressed RLE string (pycocotools' format), checked: each run is
+    written as 5-bit groups (low group first) in characters ``chr(48 + group)``, bit 5 meaning
+    "more groups follow" and bit 4 of the last group the sign; from the third run on, a run is
+    stored as its difference to the run two before."""
+    runs: list[int] = []
+    value = shift = 0
+    for ch in counts:
+        c = ch - 48
+        if not 0 <= c < 64:
+            raise ValueError(f"{where}: counts hold {chr(ch)!r}, not a compressed RLE character")
+        value |= (c & 0x1F) << shift
+        shift += 5
+        if c & 0x20:
+            if shift > 30:  # longer than any run of a mask within MAX_RLE_PIXELS
+                raise ValueError(f"{where}: counts hold a run longer than the mask")
+            continue
+        if c & 0x10:
+            value -= 1 << shift
+        if len(runs) > 2:
+            value += runs[-2]
+        if not 0 <= value <= total:
+            raise ValueError(f"{where}: counts hold a run of {value} pixels in a mask of {total}")
+        runs.append(value)
+        value = shift = 0
+    if shift:
+        raise ValueError(f"{where}: counts end inside a run (truncated)")
+    return runs
+
+
+def decode_rle(
+    seg: Mapping[str, Any],
+    where: str = "segmentation",
+    shape: tuple[int, int] | None = None,
+    max_pixels: int = MAX_RLE_PIXELS,
+) -> np.ndarray:
     """COCO RLE ``{"size": [H, W], "counts": str | list[int]}`` -> ``(H, W)`` bool mask.
 
     Compressed (string) counts are decoded directly; uncompressed (list) counts go through
-    ``pycocotools.mask.frPyObjects`` first.
+    ``pycocotools.mask.frPyObjects`` first. The size and the runs are checked before any pixel is
+    decoded: ``H`` and ``W`` whole numbers >= 1, ``H * W <= max_pixels``, equal to ``shape`` when
+    given (the image's ``(H, W)``), and the runs non-negative and summing to ``H * W``.
+
+    Raises:
+        ValueError: naming ``where``, for any of the above or a string that is not an RLE.
     """
     if not isinstance(seg, Mapping) or "size" not in seg or "counts" not in seg:
         raise ValueError(f"{where}: expected a COCO RLE dict with 'size' and 'counts'")
-    try:
-        h, w = (int(v) for v in seg["size"])
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: size must be [H, W], got {seg['size']!r}") from None
+    size = seg["size"]
+    if not isinstance(size, list | tuple) or len(size) != 2:
+        raise ValueError(f"{where}: size must be [H, W], got {str(size)[:60]}")
+    h, w = (check_id(v, f"{where}: size") for v in size)
+    if h < 1 or w < 1:
+        raise ValueError(f"{where}: size must be [H, W] with H, W >= 1, got {[h, w]}")
+    if shape is not None and (h, w) != tuple(shape):
+        raise ValueError(f"{where}: size is {[h, w]} but the image is {list(shape)} (H, W)")
+    if h * w > max_pixels:
+        raise ValueError(f"{where}: size {[h, w]} has {h * w} pixels, more than the {max_pixels} allowed")
     counts = seg["counts"]
+    if isinstance(counts, list | tuple):
+        try:
+            runs = as_whole_array(counts, f"{where}: counts") if len(counts) else np.zeros(0, np.int64)
+        except ValueError as exc:  # ragged: numpy's message names no argument
+            if str(exc).startswith(where):
+                raise
+            raise ValueError(f"{where}: counts must be whole numbers: {str(exc)[:200]}") from None
+        if runs.ndim != 1 or np.any(runs < 0) or np.any(runs > h * w):
+            raise ValueError(f"{where}: counts must be run lengths between 0 and H*W = {h * w}")
+        if int(runs.sum()) != h * w:
+            raise ValueError(f"{where}: uncompressed counts sum to {int(runs.sum())}, not H*W = {h * w}")
+        rle = mask_utils.frPyObjects({"size": [h, w], "counts": runs.tolist()}, h, w)
+    elif isinstance(counts, str | bytes):
+        try:
+            raw = counts.encode("ascii") if isinstance(counts, str) else counts
+        except UnicodeEncodeError:
+            raise ValueError(f"{where}: compressed counts must be ASCII") from None
+        total = sum(_compressed_counts(raw, where, h * w))
+        if total != h * w:  # pycocotools would leave the rest of the mask uninitialised
+            raise ValueError(f"{where}: compressed counts sum to {total}, not H*W = {h * w}")
+        rle = {"size": [h, w], "counts": raw}
+    else:
+        raise ValueError(f"{where}: counts must be a string or a list, got {type(counts).__name__}")
     try:
-        if isinstance(counts, list):
-            if sum(int(c) for c in counts) != h * w:
-                raise ValueError(f"uncompressed counts sum to {sum(counts)}, not H*W = {h * w}")
-            rle = mask_utils.frPyObjects({"size": [h, w], "counts": [int(c) for c in counts]}, h, w)
-        elif isinstance(counts, str | bytes):
-            rle = {"size": [h, w], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
-        else:
-            raise ValueError(f"counts must be a string or a list, got {type(counts).__name__}")
         with warnings.catch_warnings():
             # pycocotools' numpy-2 copy-keyword DeprecationWarning is noise for users.
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -388,6 +471,10 @@ def encode_rle(mask: np.ndarray, compressed: bool = True) -> dict[str, Any]:
 _INIT_KEYS = ("obj_id", "pose_est", "scale_est", "bbox_est", "score", "mug_handle", "segmentation")
 
 
+def _is_finite_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _init_entry(
     e: Any, where: str, categories: Mapping[int, str], rot_atol: float, inst: int
 ) -> ObjectAnnotation:
@@ -397,11 +484,8 @@ def _init_entry(
     if missing:
         raise ValueError(f"{where}: missing keys {missing}")
     cls = check_id(e["obj_id"], f"{where}: obj_id")
-    try:
-        pose = np.asarray(e["pose_est"], dtype=np.float64)
-        size = np.asarray(e["scale_est"], dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: obj_id / pose_est / scale_est are not numbers: {exc}") from exc
+    pose = as_real_array(e["pose_est"], f"{where}: pose_est")
+    size = as_real_array(e["scale_est"], f"{where}: scale_est")
     if cls not in categories:
         raise ValueError(f"{where}: obj_id {cls} is not a known class id ({sorted(categories)})")
     if pose.size == 12:
@@ -425,13 +509,18 @@ def _init_entry(
         raise ValueError(f"{where}: scale_est must be positive, got {size.tolist()}")
     bbox = None
     if e.get("bbox_est") is not None:
-        b = list(e["bbox_est"])
-        if len(b) != 4 or not all(isinstance(v, int | float) and math.isfinite(v) for v in b):
-            raise ValueError(f"{where}: bbox_est must be 4 finite numbers (x1, y1, x2, y2), got {b!r}")
+        b = e["bbox_est"]
+        if not isinstance(b, list) or len(b) != 4 or not all(_is_finite_number(v) for v in b):
+            raise ValueError(
+                f"{where}: bbox_est must be 4 finite numbers (x1, y1, x2, y2), got {str(b)[:80]}"
+            )
         bbox = (b[1], b[0], b[3], b[2])
     score = e.get("score")
-    if score is not None and not (isinstance(score, int | float) and math.isfinite(score)):
-        raise ValueError(f"{where}: score must be a finite number, got {score!r}")
+    if score is not None and not _is_finite_number(score):
+        raise ValueError(f"{where}: score must be a finite number, got {str(score)[:40]}")
+    handle = e.get("mug_handle", 1)
+    if handle not in (0, 1):  # "no" would read as True; true / false are 1 / 0
+        raise ValueError(f"{where}: mug_handle must be 0 / 1 (or true / false), got {str(handle)[:40]}")
     mask = (
         decode_rle(e["segmentation"], f"{where} segmentation") if e.get("segmentation") is not None else None
     )
@@ -443,7 +532,7 @@ def _init_entry(
         R=R,
         t=t,
         size=size,
-        handle_visible=bool(e.get("mug_handle", 1)),
+        handle_visible=bool(handle),
         bbox=bbox,  # type: ignore[arg-type]
         score=None if score is None else float(score),
         mask=mask,
@@ -466,7 +555,9 @@ def read_init_json(
 
     Raises:
         FileNotFoundError / ValueError naming the file and the entry (NaN/inf, a non-orthonormal
-        rotation beyond ``rot_atol``, non-positive sizes, bad RLE, unknown obj_id).
+        rotation beyond ``rot_atol``, non-positive sizes, an obj_id that is not a known whole
+        number, a ``mug_handle`` other than 0 / 1, strings or bools where numbers belong, a bad
+        RLE or one larger than :data:`MAX_RLE_PIXELS`), or a file nested too deeply to parse.
     """
     p = Path(path)
     data = load_json(p, "init pose file")

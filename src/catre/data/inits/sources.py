@@ -38,6 +38,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ...checks import check_id
 from ...geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in geometry; kept public here
 from ..formats.bop import model_to_box_translation
 from ..formats.bop_results import group_by_image, read_bop_results
@@ -190,13 +191,8 @@ def _from_annotation(o: ObjectAnnotation, source: str, index: int, gt_id: int | 
 
 
 def _instance_id(v: object, where: str) -> int:
-    try:
-        f = float(v)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: {v!r} is not an instance id") from None
-    if not (np.isfinite(f) and f.is_integer()):
-        raise ValueError(f"{where}: {v!r} is not an instance id")
-    return int(f)
+    # a whole number (JSON 3 or 3.0): "3", true, 1e400 and 2.5 are refused, never converted
+    return check_id(v, where)
 
 
 def _result_masks(extra: Mapping[str, Any], n: int, where: str) -> list[np.ndarray | None]:
@@ -208,7 +204,12 @@ def _result_masks(extra: Mapping[str, Any], n: int, where: str) -> list[np.ndarr
         return [None if r is None else decode_rle(r, f"{where} {PRED_MASKS_RLE_KEY}[{i}]") for i, r in
                 enumerate(rles)]  # fmt: skip
     if "pred_masks" in extra:
-        m = np.asarray(extra["pred_masks"])
+        try:
+            m = np.asarray(extra["pred_masks"])
+        except (TypeError, ValueError) as exc:  # ragged
+            raise ValueError(f"{where}: pred_masks is not an array: {exc}") from None
+        if m.dtype.kind not in "biu":
+            raise ValueError(f"{where}: pred_masks must hold 0 / 1 or bools, got dtype {m.dtype}")
         if m.ndim != 3 or m.shape[2] != n:
             raise ValueError(f"{where}: pred_masks has shape {m.shape}, expected (H, W, {n})")
         return [m[..., i].astype(bool) for i in range(n)]
@@ -248,7 +249,10 @@ def read_inits(path: str | os.PathLike[str]) -> list[InitFrame]:
             n = len(r.pred)
             ids = r.extra.get(PRED_INST_IDS_KEY)
             if ids is not None:
-                ids = np.asarray(ids).reshape(-1)
+                try:
+                    ids = np.asarray(ids).reshape(-1)
+                except (TypeError, ValueError) as exc:  # ragged
+                    raise ValueError(f"{src}: {PRED_INST_IDS_KEY} is not an array: {exc}") from None
                 if len(ids) != n:
                     raise ValueError(f"{src}: {PRED_INST_IDS_KEY} has {len(ids)} entries for {n} predictions")
             masks = _result_masks(r.extra, n, str(src))

@@ -670,12 +670,15 @@ def generate_dataset(
         job.pop("layout")
         job.pop("mask_profile")
     job.update(seed=seed, intrinsics=cam, user_models=[m.model_name for m in cfg.user_models])
+    job.update(scenes=n_scenes)
     job_text = json.dumps(job, indent=2, sort_keys=True, default=list) + "\n"
     job_file = out / "synth_job.json"
     if job_file.is_file() and job_file.read_text() != job_text:
         raise ValueError(
-            f"{out} holds frames of another synthetic data set (other seed or settings); use another out_dir"
+            f"{out} holds frames of another synthetic data set (other seed, scene count or settings); "
+            "use another out_dir"
         )
+    complete = job_file.is_file() and (out / "synth_info.json").is_file()
     if not job_file.is_file() and (any(out.glob("scene_*/*_meta.txt")) or (out / "models").exists()):
         raise ValueError(f"{out} already holds frames that catre synth cannot resume; use another out_dir")
     (out / "synth_info.json").unlink(missing_ok=True)  # written again, last, when complete
@@ -735,7 +738,9 @@ def generate_dataset(
         intrinsics=cam,
     )
     resumed = sum(r["resumed"] for r in results)
-    if resumed:
-        log.info("kept %d frames of an earlier, interrupted run", resumed)
+    if complete:
+        log.info("%s was already complete: kept its %d frames", out, resumed)
+    elif resumed:
+        log.info("kept %d frames of an earlier run that stopped before it finished", resumed)
     atomic_write_text(out / "synth_info.json", json.dumps(info, indent=2, default=list) + "\n")
     return SynthReport(out, n_scenes, len(tasks), seconds, labelled, skipped)
