@@ -359,6 +359,18 @@ def test_cli_writes_json_markdown_and_plots(tmp_path, capsys):
     assert "init" in (plots / "iterations_init.md").read_text()
 
 
+def test_compare_refuses_results_of_other_frames(tmp_path, capsys):
+    imgs = perfect_all_classes(3)
+    for i, d in enumerate(imgs):
+        d["image_path"] = f"data/real/test/scene_1/{i:04d}"
+    a = _write_results(tmp_path, "a", imgs[:2])
+    b = _write_results(tmp_path, "b", imgs[1:])
+    assert main(["eval", "nocs", str(a), "--compare", str(b)]) == 1
+    err = capsys.readouterr().err
+    assert f"--compare: {b} and {a} cover different frames" in err and "Traceback" not in err
+    assert main(["eval", "nocs", str(a), "--compare", str(a)]) == 0  # the same frames compare
+
+
 def test_cli_rejects_a_bad_file(tmp_path, capsys):
     d = perfect_all_classes()[0]
     d["gt_scales"] = d["gt_scales"][:1]

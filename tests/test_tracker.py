@@ -175,6 +175,21 @@ def tracked(sequence: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_eval_tracking_warns_on_an_unfinished_run(tracked: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    partial = tmp_path / "partial"
+    shutil.copytree(tracked, partial)
+    (partial / "tracking_metrics.json").unlink()  # what a killed catre track leaves
+    sorted(partial.glob("results_*.pkl"))[-1].unlink()
+    capsys.readouterr()
+    assert main(["eval", "tracking", str(partial)]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: {partial} has no tracking_metrics.json" in err
+    assert main(["eval", "tracking", str(tracked)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_eval_tracking_equals_track_metrics(tracked: Path, tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     js, md = tmp_path / "m.json", tmp_path / "m.md"

@@ -57,7 +57,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     n.set_defaults(func=run)
     add_bop_parser(protocols)
-    k = protocols.add_parser("tracking", help="tracking mIoU / R / t errors / 5°5cm of catre track results")
+    k = protocols.add_parser(
+        "tracking",
+        help="tracking mIoU / R / t errors / 5°5cm of catre track results",
+        description="Tracking metrics of a catre track output (per-frame results_*.pkl): mIoU, rotation and "
+        "translation errors and 5°5cm, per sequence and overall, each estimate paired with its gt instance.",
+    )
     k.add_argument("results", help="catre track output directory (results_*.pkl), or one pickle")
     k.add_argument("--json", metavar="OUT", help="write the summary as JSON")
     k.add_argument("--per-class", action="store_true", help="add one row per category to the table")
@@ -97,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         labels = [Path(args.results).name]
     sets = [load_raw_results(p) for p in paths]
+    if args.compare:
+        _check_same_frames(paths, sets)
     for p in paths:
         gap = missing_results(p)
         if gap is not None:
@@ -137,12 +144,31 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_same_frames(paths: list[str], sets: list[list[dict[str, Any]]]) -> None:
+    """Two results sets compare only on the same frames (their ``image_path`` entries)."""
+    keys = [{str(d.get("image_path")) for d in s} for s in sets]
+    if any("None" in k for k in keys):
+        return  # a file without image paths: nothing to match on
+    a_only, b_only = sorted(keys[0] - keys[1]), sorted(keys[1] - keys[0])
+    if a_only or b_only:
+        raise ValueError(
+            f"--compare: {paths[0]} and {paths[1]} cover different frames ({len(a_only)} only in the first, "
+            f"e.g. {a_only[:2]}; {len(b_only)} only in the second, e.g. {b_only[:2]}): their scores would "
+            "not compare"
+        )
+
+
 def run_tracking(args: argparse.Namespace) -> int:
     """``catre eval tracking``: pair, evaluate, print the table, write JSON / markdown."""
     from catre.data.formats.results import read_raw_results as load_raw_results
     from catre.data.io import atomic_write_text
     from catre.eval.tracking import pair_tracking_results, tracking_table
 
+    res = Path(args.results)
+    if res.is_dir() and any(res.glob("results_*.pkl")) and not (res / "tracking_metrics.json").is_file():
+        print(f"warning: {res} has no tracking_metrics.json: the catre track run that wrote it did not "
+              "finish (killed or failed?); the scores below cover the frames present",
+              file=sys.stderr)  # fmt: skip
     pairs = pair_tracking_results(load_raw_results(args.results))
     if not len(pairs):
         raise ValueError(f"{args.results}: no prediction could be paired with a gt object")

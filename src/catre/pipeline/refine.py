@@ -544,7 +544,7 @@ def refine_dataset(
     info = {
         **settings,
         "iters": iters,
-        "init": str(init),
+        "init": str(Path(init).resolve()),  # absolute: missing_results finds it from any folder
         "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
         "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
         "[k] the pose after iteration k",
