@@ -29,7 +29,7 @@ from catre.data.formats.nocs import list_frames, read_frame
 from catre.eval.pose import rotation_error_deg, translation_error_cm
 from catre.geometry.rotations import axis_angle_to_matrix
 from catre.geometry.symmetry import is_symmetric
-from catre.model import load_checkpoint, load_pretrained
+from catre.model.pretrained import load_weights
 from catre.refiner import Refiner
 
 
@@ -57,7 +57,7 @@ def main() -> None:
     )
     ap.add_argument("--json", help="also write the table here")
     args = ap.parse_args()
-    model = load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()
+    model = load_weights(ckpt=args.ckpt)[0]
     ref = Refiner(model, fit_gate=args.fit_gate)
     rot: dict[str, list[list[float]]] = defaultdict(lambda: [[] for _ in range(args.iters)])
     trans: dict[str, list[list[float]]] = defaultdict(lambda: [[] for _ in range(args.iters)])

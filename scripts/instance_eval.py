@@ -28,7 +28,8 @@ import numpy as np
 
 from catre.data.inits.perturb import perturb_bop
 from catre.data.sim.synth import SynthConfig, generate_dataset
-from catre.model import load_checkpoint, load_pretrained
+from catre.model import load_checkpoint
+from catre.model.pretrained import load_weights
 from catre.pipeline import evaluate_add, evaluate_bop, make_refiner, refine_bop
 
 GROUPS = {"cylinders": ("bottle", "can"), "boxes": ("camera", "laptop")}
@@ -71,7 +72,7 @@ def main() -> None:
         generate_dataset(root, args.scenes, seed=args.seed, config=cfg, workers=2)
     init = out / "init_posecnn.csv"
     perturb_bop(split, models, init, "posecnn", seed=0, progress=False, overwrite=True)
-    fps = load_checkpoint(args.fps)[0] if args.fps else load_pretrained("catre_instance")
+    fps = load_weights(ckpt=args.fps, pretrained=None if args.fps else "catre_instance")[0]
     box = load_checkpoint(args.box)[0] if args.box else None
     runs: list[tuple[str, str, object, str, str, dict]] = [
         ("init (PoseCNN-like)", "none", fps, "instance", "", {})

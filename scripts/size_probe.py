@@ -22,8 +22,7 @@ from torch.utils.data import DataLoader, Subset
 
 from catre.data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
 from catre.model.catre import Pose, focalize
-from catre.model.checkpoint import load_checkpoint
-from catre.model.pretrained import load_pretrained
+from catre.model.pretrained import load_weights
 
 NOISE = InitNoise(rot_std_deg=(10.0, 5.0, 2.5), trans_std=(0.01, 0.005), size_std=(0.0,),
                   size_rel_std=(0.2, 0.1, 0.05))  # fmt: skip
@@ -91,7 +90,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4)
     args = ap.parse_args()
     torch.manual_seed(0)
-    net = (load_checkpoint(args.ckpt)[0] if args.ckpt else load_pretrained()).eval()
+    net = load_weights(ckpt=args.ckpt)[0].eval()
     t0 = time.time()
     tr = cache(net, args.train, args.objects, 1)
     va = cache(net, args.val, 256, 2)
