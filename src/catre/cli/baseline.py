@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="Open3D ICP of the category prior at the init to the observed points",
         description="Align the bundled category prior placed at each init pose to the object's "
         "observed points (mask + depth, ball-sampled around the init: CATRE's points) with Open3D ICP. "
-        "Needs Open3D: pip install 'open3d>=0.18' (and apt-get install -y libusb-1.0-0).",
+        "Needs Open3D: pip install 'open3d-cpu>=0.18' (and apt-get install -y libusb-1.0-0).",
     )
     icp.add_argument("--data", required=True, help="NOCS-layout dataset (depth, masks)")
     icp.add_argument("--init", required=True, help="init poses: results_*.pkl directory or init JSON")

@@ -35,7 +35,8 @@ IcpDirection = Literal["scene-to-prior", "prior-to-scene"]
 ICP_DIRECTIONS: tuple[str, ...] = ("scene-to-prior", "prior-to-scene")
 
 _INSTALL = (
-    "Open3D is needed for the ICP baseline: pip install 'open3d>=0.18' (or pip install "
+    "Open3D is needed for ICP (the ICP baseline, the instance-level ICP finish): pip install "
+    "'open3d-cpu>=0.18' (the CPU wheel scripts/setup.sh installs; or 'open3d>=0.18', or "
     "'catre[icp]'); on Debian/Ubuntu it also needs libusb: apt-get install -y libusb-1.0-0"
 )
 
