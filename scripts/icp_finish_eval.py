@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from catre.data.inits.perturb import perturb_bop
-from catre.data.sim.shapes import load_point_models, point_model_to_shape
+from catre.data.sim.shapes import real_instance_shapes
 from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.model import load_pretrained
 from catre.pipeline import evaluate_add, evaluate_bop, make_refiner, refine_bop
@@ -44,14 +44,8 @@ def _make_set(root: Path, name: str, scenes: int, nocs: Path) -> tuple[Path, Pat
     if not (models / "models_info.json").is_file():
         cfg = SynthConfig(frames_per_scene=2, layout="bop")
         if name == "real":
-            held_out = set(load_config("synth_cpu_instance").data.train.synth.exclude_models)
-            shapes = [
-                point_model_to_shape(m)
-                for m in load_point_models(nocs / "real_train_spd.pkl", nocs / "abs_scale_real_train.pkl")
-                if m.name in held_out
-            ]
-            if len(shapes) != len(held_out):
-                raise SystemExit(f"{nocs}: found {len(shapes)} of the {len(held_out)} held-out instances")
+            held_out = load_config("synth_cpu_instance").data.train.synth.exclude_models
+            shapes = real_instance_shapes(nocs, held_out)
             cfg = SynthConfig(
                 frames_per_scene=2, layout="bop", user_models=tuple(shapes), user_model_prob=1.0
             )

@@ -63,7 +63,7 @@ from catre.data.inits.sources import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, obje
 from catre.data.io import load_pickle
 from catre.data.priors import bundled_prior
 from catre.data.sim.masks import mask_profile
-from catre.data.sim.shapes import load_point_models, point_model_to_shape
+from catre.data.sim.shapes import real_instance_shapes
 from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.plots import evaluate_iterations
 from catre.geometry.fit import fit_score
@@ -385,14 +385,7 @@ def build_data(out: Path, scenes: int, seed: int, nocs: Path) -> Path:
     data = out / "test"
     if (data / "intrinsics.json").is_file():
         return data
-    held_out = set(load_config("synth_cpu_masks").data.train.synth.exclude_models)
-    shapes = [
-        point_model_to_shape(m)
-        for m in load_point_models(nocs / "real_train_spd.pkl", nocs / "abs_scale_real_train.pkl")
-        if m.name in held_out
-    ]
-    if len(shapes) != len(held_out):
-        raise SystemExit(f"{nocs}: found {len(shapes)} of the {len(held_out)} held-out instances")
+    shapes = real_instance_shapes(nocs, load_config("synth_cpu_masks").data.train.synth.exclude_models)
     cfg = SynthConfig(user_models=tuple(shapes), user_model_prob=1.0)
     generate_dataset(data, scenes, seed=seed, config=cfg, workers=2)
     return data

@@ -39,7 +39,7 @@ from catre.data.inits.sources import read_inits
 from catre.data.io import load_pickle
 from catre.data.priors import load_mean_shapes
 from catre.data.sim.masks import mask_profile
-from catre.data.sim.shapes import load_point_models, point_model_to_shape
+from catre.data.sim.shapes import real_instance_shapes
 from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.eval.nocs import evaluate_nocs
 from catre.eval.plots import evaluate_iterations
@@ -123,15 +123,9 @@ def main() -> None:
     priors = load_mean_shapes(args.priors) if args.priors else None
     out = Path(args.out)
     model, entry = load_weights(ckpt=args.ckpt)
-    held_out = set(load_config("synth_cpu_masks").data.train.synth.exclude_models)
     nocs = Path(args.nocs)
-    shapes = [
-        point_model_to_shape(m)
-        for m in load_point_models(nocs / "real_train_spd.pkl", nocs / "abs_scale_real_train.pkl")
-        if m.name in held_out
-    ]
-    if len(shapes) != len(held_out):
-        raise SystemExit(f"{nocs}: found {len(shapes)} of the {len(held_out)} held-out instances")
+    held_out = load_config("synth_cpu_masks").data.train.synth.exclude_models
+    shapes = real_instance_shapes(nocs, held_out)
     data = out / "test"
     timings: dict[str, float] = {}
     if not (data / "intrinsics.json").is_file():

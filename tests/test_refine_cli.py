@@ -202,6 +202,26 @@ def test_eval_warns_on_a_partial_run_and_refuses_a_frame_twice(
     assert "is already in" in err and "results_copy.pkl" in err and files[1].name in err
 
 
+def _edit_first_pose(init_dir: Path, init: Path, edit) -> tuple[Path, Path, dict]:
+    """A copy of ``init_dir`` at ``init`` whose first file's first ``pred_RTs`` went through
+    ``edit`` (in place): ``(init, that file, its dict)``."""
+    shutil.copytree(init_dir, init)
+    first = sorted(init.glob("results_*.pkl"))[0]
+    d = load_pickle(first)
+    d["pred_RTs"] = d["pred_RTs"].copy()
+    edit(d["pred_RTs"][0])
+    first.write_bytes(pickle.dumps(d))
+    return init, first, d
+
+
+def _ten_metres_away(RT: np.ndarray) -> None:
+    RT[2, 3] += 10.0
+
+
+def _metres_box(RT: np.ndarray) -> None:
+    RT[:3, :3] *= 80.0  # the scale block: a box several metres on a side
+
+
 def test_refine_cli_failed_object_keeps_init(
     dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
 ) -> None:
@@ -211,13 +231,7 @@ def test_refine_cli_failed_object_keeps_init(
     failed object is bit-exact by construction of the output (checked by _check_refined_layout)."""
     data, init_dir, _ = dataset
     ckpt = save_checkpoint(tmp_path / "identity.pt", identity_model())
-    init = tmp_path / "init"
-    shutil.copytree(init_dir, init)
-    first = sorted(init.glob("results_*.pkl"))[0]
-    d = load_pickle(first)
-    d["pred_RTs"] = d["pred_RTs"].copy()
-    d["pred_RTs"][0, 2, 3] += 10.0
-    first.write_bytes(pickle.dumps(d))
+    init, first, _ = _edit_first_pose(init_dir, tmp_path / "init", _ten_metres_away)
     out = tmp_path / "out"
     assert main(["refine", "--data", str(data), "--init", str(init), "--out", str(out), "--ckpt", str(ckpt),
                  "--iters", "2", "--no-progress"]) == 0  # fmt: skip
@@ -407,15 +421,7 @@ def test_one_unusable_init_is_reported_and_the_frame_refined(
     others of its frame are refined (the frame is not skipped)."""
     data, init_dir, _ = dataset
     ckpt = save_checkpoint(tmp_path / "identity.pt", identity_model())
-    init = tmp_path / "init"
-    shutil.copytree(init_dir, init)
-    first = sorted(init.glob("results_*.pkl"))[0]
-    d = load_pickle(first)
-    d["pred_RTs"] = d["pred_RTs"].copy()
-    d["pred_RTs"][0, :3, :3] *= 9.0 / np.linalg.norm(
-        d["pred_scales"][0] * np.linalg.norm(d["pred_RTs"][0, :3, 0])
-    )
-    first.write_bytes(pickle.dumps(d))
+    init, first, d = _edit_first_pose(init_dir, tmp_path / "init", _metres_box)
     before = first.read_bytes()
     out = tmp_path / "out"
     assert main(["refine", "--data", str(data), "--init", str(init), "--out", str(out), "--ckpt", str(ckpt),

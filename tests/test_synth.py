@@ -23,6 +23,7 @@ from catre.data.sim.shapes import (
     load_user_model,
     make_shape,
     point_model_to_shape,
+    real_instance_shapes,
     size_statistics,
 )
 from catre.data.sim.synth import SynthConfig, generate_dataset, make_scene, render_frame
@@ -321,6 +322,15 @@ def test_user_mesh_round_trip(tmp_path: Path) -> None:
         load_user_model(path, "spoon")
     with pytest.raises(FileNotFoundError):
         load_user_model(tmp_path / "missing.obj", "can")
+
+
+def test_real_instance_shapes_by_name(shared_nocs: Path) -> None:
+    names = ["mug_vignesh_norm", "can_porridge_norm"]
+    shapes = real_instance_shapes(shared_nocs, names)
+    assert sorted(s.model_name for s in shapes) == sorted(names)
+    assert {s.category for s in shapes} == {"mug", "can"}
+    with pytest.raises(ValueError, match=r"holds no instance \['spoon_norm'\]"):
+        real_instance_shapes(shared_nocs, [*names, "spoon_norm"])
 
 
 def test_size_statistics_match_the_real_file(shared_nocs: Path) -> None:

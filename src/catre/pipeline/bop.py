@@ -298,20 +298,6 @@ def _bop_info(
     }
 
 
-def _check_mm(init: str | os.PathLike[str], rows: Sequence[BopEstimate]) -> None:
-    """Refuse a CSV whose translations are not in millimetres: objects a median of less than 10 mm
-    in front of the camera are metres read as mm (a camera sees nothing that close), and refining
-    from there would report wrong poses as refined."""
-    if not rows:
-        return
-    z = float(np.median([e.t[2] for e in rows]))
-    if z < 10.0:
-        raise ValueError(
-            f"{init}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "
-            "CSVs hold t in mm (multiply by 1000)"
-        )
-
-
 def refine_bop(
     data: str | os.PathLike[str],
     models: str | os.PathLike[str],
@@ -347,7 +333,6 @@ def refine_bop(
     infos = load_models_info(models_dir / "models_info.json")
     names = parse_categories(categories, list(infos))
     frames, rows_in = read_bop_inits(init, infos, names)
-    _check_mm(init, rows_in)
     priors = _bop_priors(refiner, prior, models_dir, infos, {e.obj_id for e in rows_in}, names)
     out_dir = prepare_output_dir(out, overwrite, "results.csv")
     rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,

@@ -306,7 +306,8 @@ def read_bop_inits(
     ``names`` maps an obj_id to a category name (default ``"obj_{obj_id:06d}"``).
 
     Raises:
-        ValueError: the CSV is malformed or empty, or names an obj_id ``infos`` lacks.
+        ValueError: the CSV is malformed or empty, names an obj_id ``infos`` lacks, or holds
+            translations in metres.
     """
     rows = read_bop_results(path)
     if not rows:
@@ -314,6 +315,14 @@ def read_bop_inits(
     unknown = sorted({e.obj_id for e in rows} - set(infos))
     if unknown:
         raise ValueError(f"{path}: obj_id(s) {unknown} are not in models_info.json")
+    # objects a median of under 10 mm in front of the camera are metres read as mm: no camera
+    # sees that close, and refining from there would report wrong poses as refined
+    z = float(np.median([e.t[2] for e in rows]))
+    if z < 10.0:
+        raise ValueError(
+            f"{path}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "
+            "CSVs hold t in mm (multiply by 1000)"
+        )
     names = dict(names or {})
     frames = []
     for (scene_id, im_id), idx in group_by_image(rows).items():

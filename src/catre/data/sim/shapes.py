@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -612,3 +612,18 @@ def point_model_to_shape(model: PointModel, nocs_scale: float | None = None) -> 
     face_parts = np.repeat(point_part, nf)
     # the model keeps its own name: _meta.txt must name the real instance
     return ShapeModel(mesh, model.category, size, params, model.name, face_parts, part_names)
+
+
+def real_instance_shapes(nocs_dir: str | os.PathLike[str], names: Sequence[str]) -> list[ShapeModel]:
+    """The REAL275 training instances ``names`` (e.g. those a training config leaves out) as
+    renderable shapes, from ``nocs_dir``'s ``real_train_spd.pkl`` and ``abs_scale_real_train.pkl``.
+
+    Raises:
+        ValueError: naming ``nocs_dir`` and the instances it does not hold.
+    """
+    root = Path(nocs_dir)
+    models = load_point_models(root / "real_train_spd.pkl", root / "abs_scale_real_train.pkl")
+    missing = sorted(set(names) - {m.name for m in models})
+    if missing:
+        raise ValueError(f"{root}: real_train_spd.pkl holds no instance {missing}")
+    return [point_model_to_shape(m) for m in models if m.name in set(names)]
