@@ -190,6 +190,10 @@ CANDIDATES: dict[str, tuple[Rule, ...] | None] = {
     "foot5+dist2d": (Rule("foot", k=0.05, margin=0.1, dense=True), Rule("dist", k=2.0, dense=True)),
 }
 
+#: the library's own base trim (``RefineOptions.base_trim``, refilled from each draw's kept points)
+#: at these tolerances, run through the shipped refiner
+LIBRARY: dict[str, float] = {"trim2": 0.02, "trim3": 0.03, "trim5": 0.05}
+
 
 def step_object(
     rules: Sequence[Rule],
@@ -364,7 +368,12 @@ def time_candidates(
     rec = Recorder(model, get_options(preset), entry=entry)
     for f in read_inits(init)[:frames]:
         refine_inits(rec, f, read_frame(data, f.frame_id))
-    refs = {n: StepRefiner(model, get_options(preset), entry=entry, rules=CANDIDATES[n]) for n in names}
+    refs = {
+        n: StepRefiner(
+            model, get_options(preset, base_trim=LIBRARY.get(n)), entry=entry, rules=CANDIDATES.get(n)
+        )
+        for n in names
+    }
     n_obj = sum(len(b.R) for b, _ in batches)
     runs: dict[str, list[float]] = {n: [] for n in names}
     for r in range(rounds):
@@ -490,9 +499,9 @@ def main() -> None:
         return
     if args.threads:
         torch.set_num_threads(args.threads)
-    unknown = sorted(set(args.candidates) - set(CANDIDATES))
+    unknown = sorted(set(args.candidates) - set(CANDIDATES) - set(LIBRARY))
     if unknown:
-        raise SystemExit(f"unknown candidates {unknown}; known: {list(CANDIDATES)}")
+        raise SystemExit(f"unknown candidates {unknown}; known: {list(CANDIDATES) + list(LIBRARY)}")
     model, entry = load_weights()
     if args.check_views:
         rules = {c: CANDIDATES[c] for c in args.candidates if CANDIDATES[c]}
@@ -539,12 +548,12 @@ def main() -> None:
                 base_s = None
                 rows = {}
                 for name in args.candidates:
-                    opts = get_options(preset)
+                    opts = get_options(preset, base_trim=LIBRARY.get(name))
                     ref = StepRefiner(
                         model,
                         opts,
                         entry=entry,
-                        rules=CANDIDATES[name],
+                        rules=CANDIDATES.get(name),
                         source=args.source,
                         min_keep=args.min_keep,
                         start=args.start,

@@ -59,7 +59,15 @@ VARIANTS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
     "refine_1draw_exit_5": ("catre", "refine", {"draws": 1, "early_exit": (5.0, 0.05)}),
     "refine": ("catre", "refine", {}),
     "fast": ("catre", "fast", {}),
+    "refine_trim": ("catre", "refine", {"base_trim": 0.03}),
+    "fast_trim": ("catre", "fast", {"base_trim": 0.03}),
+    "refine_no_trim": ("catre", "refine", {"base_trim": None}),
+    "fast_no_trim": ("catre", "fast", {"base_trim": None}),
+    "fast_trim5": ("catre", "fast", {"base_trim": 0.05}),
 }
+for _k in (1, 2, 3):  # point-sampling seeds: how much of a difference the sampling alone makes
+    VARIANTS[f"fast_seed{_k}"] = ("catre", "fast", {"seed": _k})
+    VARIANTS[f"fast_trim_seed{_k}"] = ("catre", "fast", {"base_trim": 0.03, "seed": _k})
 SETS = ("heldout", "real_maskrcnn", "real_leak_0", "real_leak_5", "real_leak_10", "real_leak_20")
 
 

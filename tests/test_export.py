@@ -30,8 +30,10 @@ def test_pt2_export_matches_eager_for_other_batch_sizes(tmp_path, net):
 def test_onnx_export_matches_eager(tmp_path, net):
     ort = pytest.importorskip("onnxruntime")
     pytest.importorskip("onnxscript")
-    path = export_step(net, tmp_path / "step.onnx", fmt="onnx")
-    sess = ort.InferenceSession(str(path))
+    path = export_step(net, tmp_path / "out" / "step.onnx", fmt="onnx")
+    assert [p.name for p in path.parent.iterdir()] == ["step.onnx"]  # the weights inside, no sidecar
+    moved = path.rename(tmp_path / "moved.onnx")  # a lone file keeps working
+    sess = ort.InferenceSession(str(moved))
     x = example_inputs(net, 3)
     got = sess.run(None, {n: v.numpy() for n, v in zip(["obs", "prior", "R", "t", "s"], x, strict=True)})
     with torch.no_grad():

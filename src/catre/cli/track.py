@@ -116,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
         print("no object was tracked")
         return 1
     print(
-        f"speed: {rep.hz:.1f} Hz ({rep.updates_per_s:.1f} object updates/s; {ref.device}, {args.precision})"
+        f"speed: {rep.hz:.1f} Hz ({rep.updates_per_s:.1f} object updates/s; {ref.device}, "
+        f"{ref.options.precision})"  # as resolved ("auto" -> fp32 or bf16)
     )
     print(tracking_table(rep.metrics), end="")
     print(f"wrote {rep.out / 'tracking_metrics.json'}")

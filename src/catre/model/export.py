@@ -94,8 +94,10 @@ def export_step(
                 program = torch.export.export(step, inputs, dynamic_shapes=dynamic)
             torch.export.save(program, tmp)
         else:
+            # the weights inside the file (17 MB, far below protobuf's 2 GB): a sidecar would be
+            # named after the temporary file and break once the file is renamed or copied alone
             torch.onnx.export(
-                step, inputs, str(tmp), dynamo=True, dynamic_shapes=dynamic,
+                step, inputs, str(tmp), dynamo=True, dynamic_shapes=dynamic, external_data=False,
                 input_names=["obs", "prior", "R", "t", "s"], output_names=["R_out", "t_out", "s_out"],
             )  # fmt: skip
         os.chmod(tmp, 0o644)

@@ -9,14 +9,14 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from functools import cache
 from typing import Any
 
 import numpy as np
 import torch
 
-from ..checks import check_device, check_pose
+from ..checks import as_finite_array, check_device, check_pose
 from ..data.priors import instance_prior
 from ..geometry.fit import fit_score
 from ..geometry.icp import require_open3d
@@ -25,8 +25,8 @@ from ..model.checkpoint import load_checkpoint, load_official
 from ..model.config import CatreConfig, get_config
 from ..model.pretrained import PretrainedEntry, get_entry, load_pretrained
 from .frame import FrameRefiner, ObservedBatch
-from .inputs import ArrayLike, as_clouds, prepare_points
-from .loop import draw_clouds, gate, icp_finish, run_iterations
+from .inputs import ArrayLike, as_clouds, prepare_points, prepare_prior
+from .loop import draw_clouds, gate, icp_finish, run_iterations, trim_base
 from .options import RefineOptions, get_options
 from .results import IcpFinish, RefineResult
 
@@ -105,6 +105,8 @@ class Refiner(FrameRefiner):
             resolved["chunk_size"] = auto_chunk(self.model.config)
         if opts.icp_finish is not None and not self.model.config.instance:
             resolved["icp_finish"] = None  # no model to align at the category level
+        if opts.base_trim is not None and self.model.config.instance:
+            resolved["base_trim"] = None  # measured at the category level only
         self.options: RefineOptions = opts.replace(**resolved) if resolved else opts
         if self.options.rot_iters and self.instance:
             raise ValueError("rot_iters: an instance-level refiner has no categories to hold")
@@ -241,10 +243,10 @@ class Refiner(FrameRefiner):
         names = [prior] if isinstance(prior, str) else prior
         cats = None
         if isinstance(names, (list, tuple)) and names and all(isinstance(c, str) for c in names):
-            B = 1 if np.ndim(R) == 2 else len(R)
+            B = 1 if as_finite_array(R, "R").ndim == 2 else len(R)  # a ragged R is named
             if len(names) in (1, B):  # else prepare_prior names the mismatch
                 cats = list(names) * (B // len(names))
-        return self._refine(points, prior, R, t, s, iters, cats, True, None, 0)
+        return self._refine(points, prior, R, t, s, iters, cats, True, None, 0, None)
 
     def refine_observed(self, batch: ObservedBatch, iters: int) -> RefineResult:
         """A frame's observed objects (:meth:`refine_frame`): the rotation hold by category, the
@@ -262,6 +264,7 @@ class Refiner(FrameRefiner):
             batch.gate_init,
             pool,
             batch.first_iter,
+            batch.full_prior,
         )
 
     def _refine(
@@ -276,6 +279,7 @@ class Refiner(FrameRefiner):
         may_gate_init: Any,
         pool: Sequence[np.ndarray] | None,
         first_iter: int,
+        full_prior: Callable[[], np.ndarray] | None,
     ) -> RefineResult:
         """Both entry points: checks, point draws, iterations, the fit gate, the result."""
         self.check_level(prior, s)
@@ -312,6 +316,18 @@ class Refiner(FrameRefiner):
             else (as_clouds(points, B, single) if opts.draws > 1 or finishing else [])
         )
         draws = draw_clouds(obs, [np.asarray(c, np.float32) for c in clouds], opts.draws, self.seed)
+        trim, trimmed = None, None
+        if opts.base_trim is not None:
+            dense = full_prior() if full_prior is not None else prepare_prior(prior, B, None, self.seed)
+            trimmed = np.zeros(B)
+            tol = opts.base_trim
+
+            def trim(k: int, objs: np.ndarray, pose: Pose) -> np.ndarray:
+                now = tuple(x.float().cpu().numpy() for x in pose)
+                out, n = trim_base(draws[:, objs], dense[objs], now, tol, (self.seed, first_iter + k))
+                trimmed[objs] += n / (draws.shape[0] * draws.shape[2])  # share of the draws' points
+                return out
+
         hist, ran = run_iterations(
             self.iterate,
             draws,
@@ -322,6 +338,7 @@ class Refiner(FrameRefiner):
             self.device,
             self._rot_until(cats, iters, first_iter),
             opts.early_exit,
+            trim,
         )
         ks = range(iters) if opts.fit_gate else [iters - 1]  # without the gate only the last is scored
         # instance level: scored with the model's box itself (the network never changes it)
@@ -349,7 +366,9 @@ class Refiner(FrameRefiner):
         history = [(pick(hist_R[k]), pick(hist_t[k]), pick(hist_s[k])) for k in range(iters)]
         R_out, t_out, s_out = history[-1]
         fit_out = fit[0] if single else fit
-        return RefineResult(R_out, t_out, s_out, history, fit_out, self.options, pick(ran), icp)
+        if trimmed is not None:
+            trimmed = pick(trimmed / np.maximum(ran, 1))  # mean share over the iterations run
+        return RefineResult(R_out, t_out, s_out, history, fit_out, self.options, pick(ran), icp, trimmed)
 
     def _rot_until(self, cats: list[str] | None, iters: int, first_iter: int = 0) -> np.ndarray | None:
         """``(B,)`` int: how many of these ``iters`` iterations (after ``first_iter`` already run)

@@ -18,9 +18,23 @@ from ..data.camera import Intrinsics
 from ..data.observation import FailReason, FrameObservation, fit_support_plane, observe_frame
 from ..geometry.boxes import model_box
 from .inputs import MIN_POINTS, POOL_POINTS, ArrayLike, named_priors, prepare_points, prepare_prior
+from .options import MAX_ITERS
 from .results import FrameRefineResult, RefineResult
 
 __all__ = ["FrameRefiner", "ObservedBatch"]
+
+
+def _check_seed_entropy(seed: Any, name: str) -> None:
+    """A seed entropy: a whole number >= 0 or a non-empty sequence of them (what
+    ``numpy.random.SeedSequence`` takes); None (fresh OS entropy, not reproducible) refused."""
+    try:
+        a = np.asarray(seed) if seed is not None else None
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.dtype.kind not in "iu" or a.ndim > 1 or a.size == 0 or np.any(a < 0):
+        raise ValueError(
+            f"{name} must be a whole number >= 0 or a sequence of them (seed entropy), got {seed!r}"
+        )
 
 
 @dataclass(frozen=True)
@@ -39,6 +53,8 @@ class ObservedBatch:
             more points than ``points`` holds; None: only ``points``.
         first_iter: iterations already run on these objects (one call per iteration with
             ``recrop``).
+        full_prior: returns the priors at full resolution (``(B, M, 3)``, category level: the
+            bundled 1024 points) for methods that judge points by the prior's shape; None: ``prior``.
     """
 
     points: np.ndarray
@@ -50,6 +66,7 @@ class ObservedBatch:
     gate_init: np.ndarray
     pool: Callable[[], list[np.ndarray]] | None = None
     first_iter: int = 0
+    full_prior: Callable[[], np.ndarray] | None = None
 
 
 class FrameRefiner(abc.ABC):
@@ -144,6 +161,8 @@ class FrameRefiner(abc.ABC):
             raise ValueError(f"iters must be a whole number, got {iters!r}")
         if int(iters) < 1:
             raise ValueError(f"iters must be >= 1, got {iters}")
+        if int(iters) > MAX_ITERS:
+            raise ValueError(f"iters must be at most {MAX_ITERS}, got {iters}")
         return int(iters)
 
     def prepare_prior(self, prior: Any, B: int) -> np.ndarray:
@@ -262,16 +281,18 @@ class FrameRefiner(abc.ABC):
             ok[b] = False
             errors[b] = f"only {int(obs.n_valid[b])} observed point(s); at least {min_points} are needed"
             reasons[b] = FailReason.TOO_FEW_POINTS
+        full: Any = None
         if self.instance:
             pri = models
         else:
             pri = self.prepare_prior(
                 prior if prior is not None else named_priors(cats, self.priors, self.n_prior, self.seed), B
             )
+            full = prior if prior is not None else named_priors(cats, self.priors, None, self.seed)
 
         hist = [np.broadcast_to(x.astype(np.float32), (iters, *x.shape)).copy() for x in (R0, t0, s0)]
         fit = np.full(B, np.nan)
-        icp = None
+        icp = trimmed = None
         idx = np.flatnonzero(ok)
         if len(idx):
             batch = ObservedBatch(
@@ -288,6 +309,7 @@ class FrameRefiner(abc.ABC):
                         idx, R0[idx], t0[idx], s0[idx], n_points=max(POOL_POINTS, self.n_obs)
                     ).points
                 ],
+                full_prior=None if full is None else lambda: prepare_prior(full, B, None, self.seed)[idx],
             )
             if self.recrop and iters > 1:
                 out = self._refine_recropped(observe, batch, idx, iters)
@@ -295,6 +317,9 @@ class FrameRefiner(abc.ABC):
                 out = self.refine_observed(batch, iters)
             fit[idx] = self._keep_refined(out, idx, iters, hist, ok, errors, reasons)
             icp = None if out.icp is None else out.icp.take(idx, B)
+            if out.trimmed is not None:
+                trimmed = np.full(B, np.nan)
+                trimmed[idx] = np.where(ok[idx], out.trimmed, np.nan)
         history = [(hist[0][k], hist[1][k], hist[2][k]) for k in range(iters)]
         n_valid = np.where(ok, obs.n_valid, 0)
         init = (R0.astype(np.float32), t0.astype(np.float32), s0.astype(np.float32))
@@ -310,6 +335,7 @@ class FrameRefiner(abc.ABC):
             fit,
             getattr(out, "options", None) if len(idx) else None,
             icp,
+            trimmed,
         )
 
     def _empty_result(self, iters: int) -> FrameRefineResult:
@@ -348,6 +374,8 @@ class FrameRefiner(abc.ABC):
     def _check_frame_args(B: int, masks: Any, instance_ids: Any, object_seeds: Any, min_points: int) -> None:
         if object_seeds is not None and len(object_seeds) != B:
             raise ValueError(f"object_seeds holds {len(object_seeds)} seeds for {B} objects")
+        for k, seed in enumerate(object_seeds if object_seeds is not None else []):
+            _check_seed_entropy(seed, f"object_seeds[{k}]")
         if instance_ids is not None:
             if np.shape(instance_ids) != (B,):
                 got = np.shape(instance_ids)
@@ -427,4 +455,4 @@ class FrameRefiner(abc.ABC):
                 points = np.where(again.ok[:, None, None], again.points, points)
         Rf, tf, sf = history[-1]
         # the last call's fit (on these points) and ICP finish
-        return RefineResult(Rf, tf, sf, history, out.fit, out.options, icp=out.icp)
+        return RefineResult(Rf, tf, sf, history, out.fit, out.options, icp=out.icp, trimmed=out.trimmed)

@@ -1,12 +1,14 @@
 """CATRE's iteration loop as steps around one network step: point draws, the rotation hold and the
-fit gate (DESIGN.md §3; the draws, the hold and the gate are catre's additions, off in the
-``paper`` preset).
+fit gate (DESIGN.md §3; the draws, the hold, the base trim and the gate are catre's additions,
+off in the ``paper`` preset).
 
 One iteration runs the network on ``D`` point draws of every object (``D = 1``: the paper's),
 takes the mean of their outputs (rotation: the chordal mean), keeps a held rotation, and moves
-on from that pose. The fit gate then picks, per object, the estimate that explains the observation
-best among the iterations (and optionally the init). At the instance level, an ICP finish
-(:func:`icp_finish`) may then align the object's own model with the observation.
+on from that pose; the base trim (:func:`trim_base`) may first replace the observed points that
+lie on the support plane around the object's base. The fit gate then picks, per object, the
+estimate that explains the observation best among the iterations (and optionally the init). At
+the instance level, an ICP finish (:func:`icp_finish`) may then align the object's own model
+with the observation.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from ..data.observation import sample_points
 from ..geometry.fit import fit_score
@@ -24,11 +27,23 @@ from ..geometry.rotations import geodesic_angle, geodesic_angle_torch, mean_rota
 from ..model.catre import Pose
 from .results import IcpFinish
 
-__all__ = ["converged", "draw_clouds", "gate", "icp_finish", "run_iterations"]
+__all__ = ["converged", "draw_clouds", "gate", "icp_finish", "run_iterations", "trim_base"]
 
 #: ``iterate(obs (D * B, N_o, 3), prior (B, N_p, 3), pose, iters) -> [Pose] * iters``, tensors on the
 #: device (D point draws of each object, draw-major: :func:`catre.model.catre.focalize`)
 Iterate = Callable[[torch.Tensor, torch.Tensor, Pose, int], list[Pose]]
+
+#: ``trim(k, objects (m,) int, pose) -> (D, m, N_o, 3)``: the draws of these objects (indices into
+#: the batch) to feed iteration ``k`` from their current ``pose`` (tensors of m objects)
+Trim = Callable[[int, np.ndarray, Pose], np.ndarray]
+
+#: The base trim's band: object-frame heights below ``-s_y / 2 + BASE_BAND * s_y`` (where table
+#: points that a mask leaks sit), and its smallest footprint tolerance in metres.
+BASE_BAND = 0.1
+BASE_FLOOR = 0.005
+#: A draw of which fewer than this share survives the trim is left as it is (its pose is too far
+#: off to judge its points by).
+BASE_MIN_KEEP = 0.5
 
 
 def draw_clouds(obs: np.ndarray, clouds: Sequence[np.ndarray], draws: int, seed: int) -> np.ndarray:
@@ -57,6 +72,7 @@ def run_iterations(
     device: torch.device,
     rot_until: np.ndarray | None = None,
     early_exit: tuple[float, float] | None = None,
+    trim: Trim | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
     """Every iteration's ``(R (iters, B, 3, 3), t (iters, B, 3), s (iters, B, 3))`` float32, and
     ``(B,)`` int the network iterations each object ran.
@@ -65,8 +81,9 @@ def run_iterations(
     (B, N_p, 3)``; ``init``: ``(R (B, 3, 3), t (B, 3), s (B, 3))``; iteration ``k`` turns object
     ``b`` only while ``k < rot_until[b]`` (None: always); ``early_exit``: ``(degrees, fraction)``
     below which an update stops its object (:func:`converged`), whose later iterations then
-    repeat its pose. Objects go through in chunks of ``chunk // D`` (a chunk holds D draws of
-    each of its objects); the means stay on the device.
+    repeat its pose; ``trim``: the draws each iteration sees instead of ``obs`` (:data:`Trim`,
+    the base trim). Objects go through in chunks of ``chunk // D`` (a chunk holds D draws of each
+    of its objects); the means stay on the device.
     """
     D, B = obs.shape[:2]
     hist = tuple(np.empty((iters, B, *shape), np.float32) for shape in ((3, 3), (3,), (3,)))
@@ -79,7 +96,7 @@ def run_iterations(
     with torch.inference_mode():
         for lo in range(0, B, step):
             sl = slice(lo, min(lo + step, B))
-            if D == 1 and rot_until is None and early_exit is None:  # every iteration in one call
+            if D == 1 and rot_until is None and early_exit is None and trim is None:  # one call
                 poses = iterate(
                     tensor(obs[0, sl]), tensor(pri[sl]), Pose(*(tensor(x[sl]) for x in init)), iters
                 )
@@ -92,12 +109,23 @@ def run_iterations(
                     iters,
                     None if rot_until is None else torch.as_tensor(rot_until[sl], device=device),
                     early_exit,
+                    None if trim is None else _offset(trim, sl.start),
                 )
                 ran[sl] = ran_sl.cpu().numpy()
             for k, pose in enumerate(poses):
                 for h, x in zip(hist, pose, strict=True):
                     h[k, sl] = x.float().cpu().numpy()
     return hist, ran
+
+
+def _offset(trim: Trim, lo: int) -> Callable[[int, torch.Tensor, Pose], torch.Tensor]:
+    """``trim`` for a chunk starting at object ``lo``: chunk indices in, draws as a tensor out."""
+
+    def step(k: int, active: torch.Tensor, pose: Pose) -> torch.Tensor:
+        draws = trim(k, lo + active.cpu().numpy(), pose)
+        return torch.as_tensor(draws, dtype=torch.float32, device=active.device)
+
+    return step
 
 
 def converged(prev: Pose, new: Pose, early_exit: tuple[float, float]) -> torch.Tensor:
@@ -121,6 +149,7 @@ def _stepwise(
     iters: int,
     held_at: torch.Tensor | None,
     early_exit: tuple[float, float] | None,
+    trim: Callable[[int, torch.Tensor, Pose], torch.Tensor] | None = None,
 ) -> tuple[list[Pose], torch.Tensor]:
     """One chunk, one iteration at a time: ``obs (D, n, N_o, 3)``; the D draws' outputs averaged,
     held rotations kept, and only the objects still moving run the network."""
@@ -133,8 +162,9 @@ def _stepwise(
             poses.append(cur)
             continue
         m = len(active)
-        o = obs[:, active].reshape(D * m, *obs.shape[2:])  # draw-major: row j * m + i is draw j of object i
         now = Pose(*(x[active] for x in cur))
+        o = obs[:, active] if trim is None else trim(k, active, now)
+        o = o.reshape(D * m, *obs.shape[2:])  # draw-major: row j * m + i is draw j of object i
         tiled = Pose(*(x.repeat(D, *([1] * (x.ndim - 1))) for x in now))
         out = iterate(o, pri[active], tiled, 1)[0]  # the prior is encoded once for the D draws
         Rk, tk, sk = (x.float().reshape(D, m, *x.shape[1:]) for x in out)
@@ -148,6 +178,65 @@ def _stepwise(
         if early_exit is not None:
             active = active[~converged(now, new, early_exit)]
     return poses, ran
+
+
+def trim_base(
+    draws: np.ndarray,
+    dense: np.ndarray,
+    pose: tuple[np.ndarray, np.ndarray, np.ndarray],
+    tolerance: float,
+    seed: tuple[int, ...],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The base trim: replace the observed points that lie in the object's base band but off its
+    footprint, the table points a leaking mask adds around the base.
+
+    At the estimate ``x = R (s * p) + t`` the object-frame points are ``q = R^T (x - t)``; the base
+    band is ``q_y < -s_y / 2 + BASE_BAND * s_y`` and, with ``tol = max(tolerance * |s|,
+    BASE_FLOOR)``, the footprint is the ``(x, z)`` of the prior's own points (scaled by ``s``) up to
+    ``tol`` above that band. A band point farther than ``tol`` along the table from the footprint
+    is replaced by one of its draw's kept points
+    (slots keep their index: the network weighs points by index). Distances to the posed prior do
+    not separate table points from the object's (measured: docs/experiments/leak_robustness.md);
+    the footprint does, and a clean view of the prior itself loses no point.
+
+    Args:
+        draws: (D, B, N_o, 3) observed points, camera frame, metres.
+        dense: (B, M, 3) the priors at full resolution (box of side 1), y up.
+        pose: the current ``R (B, 3, 3)``, ``t (B, 3)``, ``s (B, 3)``.
+        tolerance: the footprint tolerance as a fraction of the box diagonal.
+        seed: the generators' seed; draw ``j`` of each object refills from ``(*seed, j)``, so an
+            object's points never depend on its batch-mates.
+
+    Returns:
+        ``(draws (D, B, N_o, 3) float32, replaced (B,) int)``: the trimmed draws (a draw is left
+        as it is where its footprint has fewer than 3 points or less than ``BASE_MIN_KEEP`` of
+        it would be kept) and how many points of each object were replaced.
+    """
+    R, t, s = (np.asarray(x, np.float64) for x in pose)
+    D, B, n = draws.shape[:3]
+    local = np.einsum("dbnj,bjk->dbnk", draws - t[None, :, None], R)  # R^T (x - t), row vectors
+    top = -s[:, 1] / 2 + BASE_BAND * s[:, 1]
+    low = local[..., 1] < top[None, :, None]  # (D, B, N)
+    out = draws.astype(np.float32, copy=True)
+    replaced = np.zeros(B, np.int64)
+    for b in np.flatnonzero(low.any(axis=(0, 2))):
+        tol = max(tolerance * float(np.linalg.norm(s[b])), BASE_FLOOR)
+        own = dense[b] * s[b]
+        foot = own[own[:, 1] < top[b] + tol][:, [0, 2]]  # up to tol above: noise crosses the band's top
+        if len(foot) < 3:
+            continue
+        sel = low[:, b]
+        far = cKDTree(foot).query(local[:, b][sel][:, [0, 2]])[0] > tol
+        drop = np.zeros((D, n), bool)
+        drop[sel] = far
+        for j in np.flatnonzero(drop.any(axis=1)):
+            kept = np.flatnonzero(~drop[j])
+            if len(kept) < BASE_MIN_KEEP * n:
+                continue
+            slots = np.flatnonzero(drop[j])
+            out[j, b, slots] = draws[j, b, np.random.default_rng((*seed, j)).choice(kept, len(slots))]
+            replaced[b] += len(slots)
+    return out, replaced
 
 
 def gate(

@@ -20,8 +20,18 @@ from ..geometry.symmetry import CATEGORIES
 
 __all__ = ["PRESETS", "Precision", "RefineOptions", "get_options"]
 
+#: Most iterations per call and most point draws a refinement may ask for; the history of every
+#: iteration and the draws are allocated at once, so larger values are refused up front.
+MAX_ITERS = 100
+MAX_DRAWS = 64
+
 Precision = Literal["fp32", "bf16", "auto"]
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
+
+
+def _check_at_most(value: int, name: str, bound: int) -> None:
+    if value > bound:
+        raise ValueError(f"{name} must be at most {bound}, got {value!r}")
 
 
 def _check_bool(value: Any, name: str) -> bool:
@@ -46,13 +56,11 @@ def _check_rot_iters(value: Any) -> Mapping[str, int] | None:
     )
 
 
-def _check_icp_finish(value: Any) -> float | None:
+def _check_fraction(value: Any, name: str) -> float | None:
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
-        raise ValueError(
-            f"icp_finish must be a fraction of the box diagonal in (0, 1) or None, got {value!r}"
-        )
+        raise ValueError(f"{name} must be a fraction of the box diagonal in (0, 1) or None, got {value!r}")
     return float(value)
 
 
@@ -103,6 +111,10 @@ class RefineOptions:
             cut-off as a fraction of the model's box diagonal; its pose is kept only where it fits
             at least as well (:func:`catre.refiner.loop.icp_finish`). None: off (the paper's). A
             category-level refiner has no model to align: its options resolve it to None.
+        base_trim: category level: before every iteration, replace the observed points in the
+            object's base band that lie off the prior's footprint by more than this fraction of
+            the box diagonal (table points of a leaking mask; :func:`catre.refiner.loop.trim_base`).
+            None: off (the paper's). An instance-level refiner resolves it to None.
     """
 
     iters: int | None = None
@@ -118,13 +130,16 @@ class RefineOptions:
     compile: bool = False
     early_exit: tuple[float, float] | None = None
     icp_finish: float | None = None
+    base_trim: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("fit_gate", "gate_init", "recrop", "remove_plane", "compile"):
             _check_bool(getattr(self, name), name)
         if self.iters is not None:
             check_count(self.iters, "iters")
+            _check_at_most(self.iters, "iters", MAX_ITERS)
         check_count(self.draws, "draws")
+        _check_at_most(self.draws, "draws", MAX_DRAWS)
         if self.chunk_size is not None:
             check_count(self.chunk_size, "chunk_size")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -133,7 +148,8 @@ class RefineOptions:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         object.__setattr__(self, "rot_iters", _check_rot_iters(self.rot_iters))
         object.__setattr__(self, "early_exit", _check_early_exit(self.early_exit))
-        object.__setattr__(self, "icp_finish", _check_icp_finish(self.icp_finish))
+        object.__setattr__(self, "icp_finish", _check_fraction(self.icp_finish, "icp_finish"))
+        object.__setattr__(self, "base_trim", _check_fraction(self.base_trim, "base_trim"))
         # the incompatible pairs, each refused here and nowhere else
         if self.gate_init and not self.fit_gate:
             raise ValueError("gate_init: the init competes in the fit gate; it needs fit_gate=True")

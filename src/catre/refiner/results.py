@@ -54,7 +54,9 @@ class RefineResult:
     ``iters_run``: ``(B,)`` int (or an int) the network iterations each object ran, fewer than
     ``len(history)`` where ``early_exit`` stopped it (None for the baselines); ``icp``: what the
     instance-level ICP finish did (:class:`IcpFinish`; None when it did not run), whose kept poses
-    are the result and the last history entry.
+    are the result and the last history entry; ``trimmed``: ``(B,)`` (or a float) the share of
+    each object's observed points that the base trim replaced, averaged over its iterations (None
+    when the trim is off).
     """
 
     R: np.ndarray
@@ -65,6 +67,7 @@ class RefineResult:
     options: RefineOptions | None = None
     iters_run: np.ndarray | int | None = None
     icp: IcpFinish | None = None
+    trimmed: np.ndarray | float | None = None
 
     def __len__(self) -> int:
         return 1 if self.R.ndim == 2 else len(self.R)
@@ -94,6 +97,8 @@ class FrameRefineResult:
         options: the :class:`~catre.refiner.options.RefineOptions` used (None for the baselines).
         icp: the instance-level ICP finish, one entry per object (:class:`IcpFinish`), None when
             it did not run.
+        trimmed: (B,) the share of each object's observed points the base trim replaced
+            (:attr:`RefineResult.trimmed`; NaN where ``ok`` is False), None when it did not run.
     """
 
     R: np.ndarray
@@ -109,6 +114,7 @@ class FrameRefineResult:
     fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
     options: RefineOptions | None = None
     icp: IcpFinish | None = None
+    trimmed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.R)
