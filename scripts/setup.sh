@@ -21,7 +21,7 @@ if ! "$PY" -m pip install --quiet --only-binary=:all: -e ".[dev]"; then
 fi
 
 # The ICP baseline's Open3D (CPU wheel) and the libusb it links against; optional: without
-# them `catre baseline icp` says how to install them and its tests skip.
+# them `catre refine --method icp` says how to install them and its tests skip.
 if ! "$PY" -c "import open3d" >/dev/null 2>&1; then
   if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libusb-1.0; then
     echo "setup: installing Debian's libusb-1.0-0 (Open3D needs it)"

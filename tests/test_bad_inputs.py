@@ -21,7 +21,9 @@ import pytest
 import torch
 
 from catre import Refiner, Tracker
+from catre.checks import check_model_points
 from catre.cli.main import main
+from catre.data.camera import REAL275
 from catre.data.depth import load_depth
 from catre.data.formats.results import read_init_json
 from catre.data.inits.sources import read_inits
@@ -29,6 +31,8 @@ from catre.data.priors import load_mean_shapes
 from catre.data.sim.synth import SynthConfig, generate_dataset
 from catre.geometry.symmetry import category_id
 from catre.model.checkpoint import CheckpointError
+from catre.refiner import get_options
+from catre.train.config import apply_overrides
 
 MARKER = "catre_bad_input_marker"
 
@@ -157,6 +161,7 @@ API_CASES: dict[str, Case] = {
     ),
     "R_wrong_shape": Case(lambda r, f: _refine(r, R=np.eye(3, 4)), ValueError, r"^R must have shape"),
     "R_nan": Case(lambda r, f: _refine(r, R=np.full((3, 3), np.nan)), ValueError, r"^R contains NaN"),
+    "R_ragged": Case(lambda r, f: _refine(r, R=[[1, 0, 0], [0, 1], [0, 0, 1]]), ValueError, r"^R must be"),
     "t_nan": Case(lambda r, f: _refine(r, t=np.array([0, np.nan, 0.6])), ValueError, r"^t contains NaN"),
     "t_huge": Case(lambda r, f: _refine(r, t=np.array([0, 0, 1e39])), ValueError, r"^t must lie within 20 m"),
     "t_beyond_range": Case(
@@ -331,6 +336,49 @@ API_CASES: dict[str, Case] = {
         lambda r, f: read_init_json(_init_json(f, "true")), ValueError, r"obj_id must be a whole number"
     ),
     "tracker_min_points": Case(lambda r, f: Tracker(r, min_points=0), ValueError, r"^min_points"),
+    # upper bounds, refused before anything is allocated (issue #29)
+    "options_draws_too_many": Case(
+        lambda r, f: get_options("paper", draws=10**9),
+        ValueError,
+        r"^draws must be at most 64, got 1000000000",
+    ),
+    "options_iters_too_many": Case(
+        lambda r, f: get_options("paper", iters=101), ValueError, r"^iters must be at most 100, got 101"
+    ),
+    "refine_iters_too_many": Case(
+        lambda r, f: _refine(r, iters=10**9), ValueError, r"^iters must be at most 100"
+    ),
+    # object_seeds: seed entropies, never None (fresh OS entropy) or a fraction
+    "frame_object_seeds_negative": Case(
+        lambda r, f: _frame(r, object_seeds=[-1]),
+        ValueError,
+        r"^object_seeds\[0\] must be a whole number >= 0",
+    ),
+    "frame_object_seeds_fraction": Case(
+        lambda r, f: _frame(r, object_seeds=[2.5]), ValueError, r"^object_seeds\[0\] .*got 2\.5"
+    ),
+    "frame_object_seeds_none": Case(
+        lambda r, f: _frame(r, object_seeds=[None]), ValueError, r"^object_seeds\[0\] .*got None"
+    ),
+    "frame_object_seeds_ragged": Case(
+        lambda r, f: _frame(r, object_seeds=[[1, [2]]]), ValueError, r"^object_seeds\[0\]"
+    ),
+    "model_points_3_distinct": Case(
+        lambda r, f: check_model_points(np.repeat(np.eye(3) * 0.05, 10, axis=0), 1),
+        ValueError,
+        r"^prior: model 0 has 3 distinct point\(s\) \(of 30\)",
+    ),
+    "frame_K_of_another_image": Case(
+        lambda r, f: _frame(r, K=REAL275),
+        ValueError,
+        r"^K is the camera of a 640 x 480 image, the depth .* 64 x 48",
+    ),
+    "train_override_empty_key": Case(
+        lambda r, f: apply_overrides({}, ["=3"]), ValueError, r"^override '=3': empty key"
+    ),
+    "train_override_empty_part": Case(
+        lambda r, f: apply_overrides({}, ["optim..lr=3"]), ValueError, r"^override 'optim\.\.lr=3': empty key"
+    ),
     "tracker_max_size_change": Case(
         lambda r, f: Tracker(r, max_size_change=0.5), ValueError, r"^max_size_change"
     ),
@@ -483,6 +531,31 @@ CLI_CASES: dict[str, tuple[Callable[[dict[str, str]], list[str]], int, str]] = {
         lambda f: ["eval", "tracking", f["root"] + "/nope"],
         1,
         r"results path not found",
+    ),
+    "synth_seed_negative": (
+        lambda f: ["synth", "--out", f["root"] + "/s_neg", "--scenes", "1", "--seed", "-1"],
+        1,
+        r"seed must be a whole number >= 0, got -1",
+    ),
+    "synth_model_category_without_models": (
+        lambda f: ["synth", "--out", f["root"] + "/s_mc", "--scenes", "1", "--model-category", "mug"],
+        1,
+        r"--model-category: .*no mesh was given with --models",
+    ),
+    "perturb_seed_negative": (
+        lambda f: [
+            "perturb",
+            "--data",
+            f["data"],
+            "--profile",
+            "spd",
+            "--out",
+            f["root"] + "/p_neg",
+            "--seed",
+            "-1",
+        ],
+        1,
+        r"seed must be a whole number >= 0, got -1",
     ),
     "synth_scenes_zero": (lambda f: ["synth", "--out", f["root"] + "/s1", "--scenes", "0"], 1, r"--scenes"),
     "synth_out_is_a_file": (
@@ -648,8 +721,16 @@ CLI_CASES: dict[str, tuple[Callable[[dict[str, str]], list[str]], int, str]] = {
     ),
     "demo_category_unknown": (lambda f: ["demo", "--category", "chair", *SMALL], 1, r"'chair'"),
     "demo_iters_zero": (lambda f: ["demo", "--iters", "0", *SMALL], 1, r"iters must be >= 1"),
-    "baseline_init_missing": (
-        lambda f: ["baseline", "none", "--init", f["root"] + "/nope.json", "--out", f["root"] + "/b1"],
+    "method_none_init_missing": (
+        lambda f: [
+            "refine",
+            "--method",
+            "none",
+            "--init",
+            f["root"] + "/nope.json",
+            "--out",
+            f["root"] + "/b1",
+        ],
         1,
         r"init file not found: .*nope\.json",
     ),

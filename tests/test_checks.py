@@ -81,3 +81,22 @@ def test_check_points_and_vec3():
         check_vec3([1, 2], "c")
     with pytest.raises(ValueError, match="c contains NaN"):
         check_vec3([1, np.nan, 2], "c")
+
+
+def test_model_points_count_distinct_points() -> None:
+    from catre.checks import check_model_points
+
+    corners = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.04, 0.04) for z in (-0.03, 0.03)])
+    assert check_model_points(np.repeat(corners, 3, axis=0), 2).shape == (2, 24, 3)  # 8 distinct
+    three = np.repeat(corners[:3], 10, axis=0)
+    with pytest.raises(ValueError, match=r"^prior: model 1 has 3 distinct point\(s\) \(of 30\); at least 8"):
+        check_model_points(np.stack([np.repeat(corners, 4, axis=0)[:30], three]), 2)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_check_device_refuses_cuda_without_cuda_naming_the_argument() -> None:
+    from catre.checks import check_device
+
+    assert check_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"^--device='cuda:0' was requested but CUDA is not available"):
+        check_device("cuda:0", "--device")

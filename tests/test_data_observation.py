@@ -50,7 +50,7 @@ def test_uint16_and_float_depth_are_equivalent():
     mm[::7, ::5] = 0  # holes
     a = backproject(mm, REAL275.K)
     b = backproject(mm.astype(np.float64) / 1000.0, REAL275.K, depth_scale=123.0)  # scale ignored
-    c = backproject(mm, REAL275)  # Intrinsics accepted as K
+    c = backproject(mm, Intrinsics.from_matrix(REAL275.K, width=W, height=H))  # Intrinsics accepted as K
     assert len(a) == int((mm > 0).sum())
     np.testing.assert_allclose(a, b, rtol=1e-6)
     np.testing.assert_array_equal(a, c)
@@ -358,3 +358,20 @@ def test_observe_frame_frame_level_errors_raise():
         observe_frame(depth, SMALL.K, label[:, :10], ts, ss, instance_ids=[1])
     with pytest.raises(ValueError, match="ratio"):
         observe_frame(depth, SMALL.K, label, ts, ss, instance_ids=[1], ball_ratio=-1.0)
+
+
+def test_intrinsics_of_another_image_size_are_refused_naming_K():
+    depth = np.full((H, W), 600, np.uint16)
+    other = Intrinsics(60.0, 58.0, 31.5, 23.25, width=2 * W, height=2 * H)
+    assert backproject(depth, SMALL).shape == (H * W, 3)
+    assert backproject(depth, other.K).shape == (H * W, 3)  # a bare matrix has no image size
+    with pytest.raises(
+        ValueError, match=rf"^K is the camera of a {2 * W} x {2 * H} image, the depth image is"
+    ):
+        backproject(depth, other)
+    masks = np.zeros((1, H, W), bool)
+    masks[0, 10:30, 10:40] = True
+    args = dict(t_inits=np.array([[0.0, 0.0, 0.6]]), s_inits=np.array([[0.1, 0.1, 0.1]]), n_points=64)
+    assert observe_frame(depth, SMALL, masks, **args).ok.all()
+    with pytest.raises(ValueError, match=r"^K is the camera of a 128 x 96 image, the depth image is 64 x 48"):
+        observe_frame(depth, other, masks, **args)

@@ -378,3 +378,24 @@ def test_cli_rejects_a_bad_file(tmp_path, capsys):
     assert main(["eval", "nocs", str(res_dir)]) == 1
     assert "gt_scales" in capsys.readouterr().err
     assert main(["eval", "nocs", str(tmp_path / "missing")]) == 1
+
+
+def test_cli_never_writes_its_outputs_into_or_over_the_results(tmp_path, capsys):
+    res = _write_results(tmp_path, "res", perfect_all_classes(2))
+    other = _write_results(tmp_path, "other", perfect_all_classes(2))
+    one = res / "results_real_test_scene_1_0000.pkl"
+    before = {p: p.read_bytes() for p in sorted(tmp_path.rglob("*.pkl"))}
+    cases = [
+        (["--json", str(one)], f"--json {one} lies inside the input RESULTS {res}"),
+        (["--markdown", str(res / "t.md")], f"--markdown {res / 't.md'} lies inside the input RESULTS"),
+        (["--plot-dir", str(res)], f"--plot-dir {res} is the input RESULTS {res}"),
+        (["--compare", str(other), "--json", str(other / "s.json")], "lies inside the input --compare"),
+    ]
+    for extra, words in cases:
+        assert main(["eval", "nocs", str(res), *extra]) == 1
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err
+    assert main(["eval", "nocs", str(one), "--json", str(one)]) == 1
+    assert f"--json {one} is the input RESULTS {one}" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in sorted(tmp_path.rglob("*.pkl"))} == before
+    assert sorted(p.name for p in res.iterdir()) == sorted(p.name for p in other.iterdir())

@@ -95,11 +95,11 @@ def _pred_arrays(path: Path) -> list[dict]:
     return [load_pickle(f) for f in sorted(path.glob("results_*.pkl"))]
 
 
-def test_baseline_none_reproduces_the_init(data: Path, tmp_path: Path) -> None:
+def test_method_none_reproduces_the_init(data: Path, tmp_path: Path) -> None:
     init = tmp_path / "init"
     perturb_dataset(data, "spd", init, seed=0, progress=False)
     out = tmp_path / "none"
-    assert main(["baseline", "none", "--init", str(init), "--out", str(out), "--no-progress"]) == 0
+    assert main(["refine", "--method", "none", "--init", str(init), "--out", str(out), "--no-progress"]) == 0
     a, b = _pred_arrays(init), _pred_arrays(out)
     assert len(a) == len(b) and sorted(p.name for p in init.iterdir()) == sorted(
         p.name for p in out.iterdir()
@@ -150,7 +150,8 @@ def test_baseline_icp_on_synthetic_frames(data: Path, tmp_path: Path) -> None:
     init_dir = tmp_path / "init_dir"
     perturb_dataset(data, "gt-noise", init_dir, seed=0, progress=False)
     for method in ("point-scale", "plane"):
-        args = ["baseline", "icp", "--data", str(data), "--init", str(init_dir), "--method", method]
+        args = ["refine", "--method", "icp", "--data", str(data), "--init", str(init_dir)]
+        args += ["--icp-method", method]
         assert main([*args, "--out", str(tmp_path / method), "--no-progress"]) == 0
         got = read_results_dir(tmp_path / method)
         assert len(got) == 2

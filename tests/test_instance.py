@@ -167,7 +167,7 @@ def test_refine_does_not_depend_on_the_model_origin() -> None:
         ({"s": [0.1, 0.1, 0.1]}, "s: .*instance-level refiner, which has no size input"),
         ({"prior": "mug"}, "prior: .*instance-level refiner; give the object's model points"),
         ({"prior": ["mug"]}, "prior: .*instance-level refiner"),
-        ({"prior": np.zeros((100, 3))}, "prior: the box of model 0 has sides .* degenerate"),
+        ({"prior": np.zeros((100, 3))}, "prior: model 0 has 1 distinct point"),
         ({"prior": np.full((100, 3), np.nan)}, "prior"),
         ({"prior": np.ones((4, 3))}, "at least 8"),
         ({"prior": np.ones((100, 2))}, r"prior \(model points\) must have shape \(M, 3\)"),

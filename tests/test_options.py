@@ -61,6 +61,22 @@ def test_options_are_frozen_checked_and_refuse_combinations_naming_both() -> Non
     assert o.to_dict()["rot_iters"] == {"camera": 1} and isinstance(o.to_dict()["rot_iters"], dict)
 
 
+def test_draws_and_iters_have_upper_bounds_checked_before_any_allocation() -> None:
+    from catre.refiner.options import MAX_DRAWS, MAX_ITERS
+
+    assert (MAX_DRAWS, MAX_ITERS) == (64, 100)
+    ok = get_options("refine", draws=MAX_DRAWS, iters=MAX_ITERS, base_trim=0.1)  # the bounds themselves
+    assert (ok.draws, ok.iters, ok.base_trim) == (64, 100, 0.1)
+    with pytest.raises(ValueError, match=r"^draws must be at most 64, got 65$"):
+        RefineOptions(draws=65)
+    with pytest.raises(ValueError, match=r"^iters must be at most 100, got 101$"):
+        RefineOptions(iters=101)
+    ref = catre.Refiner("catre_256")
+    assert ref.resolve_iters(MAX_ITERS) == 100
+    with pytest.raises(ValueError, match=r"^iters must be at most 100, got 1000000000$"):
+        ref.resolve_iters(10**9)
+
+
 def test_one_construction_point_and_no_attribute_set_afterwards() -> None:
     net = catre.build_model("catre_256").eval()
     ref = catre.Refiner(net, "paper", draws=2, seed=3)

@@ -186,3 +186,14 @@ def test_cli(data: Path, tmp_path: Path) -> None:
     assert main([*common, "--profile", "dualposenet", "--format", "json", "--out", str(js)]) == 0
     assert read_init_json(js)
     assert main([*common, "--profile", "spd", "--out", str(out)]) == 1  # refuses to mix files
+
+
+def test_perturb_never_writes_into_its_data_and_checks_the_seed_first(data: Path, tmp_path: Path) -> None:
+    before = {p: p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()}
+    for out, how in ((data, "is"), (data / "scene_1", "lies inside"), (data.parent, "contains")):
+        with pytest.raises(ValueError, match=rf"^--out {out} {how} the input --data {data}"):
+            perturb_dataset(data, "spd", out, overwrite=True, progress=False)
+    with pytest.raises(ValueError, match=r"^seed must be a whole number >= 0, got -1$"):
+        perturb_dataset(data, "spd", tmp_path / "p", seed=-1, progress=False)
+    assert not (tmp_path / "p").exists()
+    assert {p: p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()} == before

@@ -152,3 +152,18 @@ def test_refine_bop_bad_inputs(bop: tuple[Path, Path, Path], tmp_path: Path, cap
     assert "--models: only used with --format bop" in capsys.readouterr().err
     with pytest.raises(ValueError, match="expected OBJ_ID=NAME"):
         parse_categories(["mug"], [1])
+
+
+def test_refine_bop_never_writes_into_its_inputs(
+    bop: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    """--out inside --data or --models, or holding --init, is refused before anything is read."""
+    split, models, init = bop
+    before = {p: p.read_bytes() for p in (init, models / "models_info.json")}
+    for out, flag, how in ((split / "o", "--data", "lies inside"), (models, "--models", "is"),
+                           (init.parent, "--init", "contains")):  # fmt: skip
+        assert main(_args(bop, out, "--method", "none", "--overwrite", "--no-progress")) == 1
+        err = capsys.readouterr().err
+        assert f"--out {out} {how} the input {flag} " in err and "Traceback" not in err
+    assert not (split / "o").exists() and not (models / "results.csv").exists()
+    assert {p: p.read_bytes() for p in before} == before

@@ -429,10 +429,149 @@ def test_one_unusable_init_is_reported_and_the_frame_refined(
     text = capsys.readouterr().out
     got = _raw(out)[first.name]
     assert got["refine_ok"].tolist() == [False] + [True] * (len(got["refine_ok"]) - 1)
-    assert (
-        got["refine_reasons"][0] == "bad_init"
-        and "unusable init: s must be box sides" in got["refine_errors"][0]
+    assert got["refine_reasons"][0] == "bad_init"
+    # the message names the init's file and entry, then why
+    assert re.search(
+        rf"unusable init: .*{first.name}: prediction 0: s must be box sides", got["refine_errors"][0]
     )
     np.testing.assert_array_equal(got["pred_RTs"][0], d["pred_RTs"][0])  # kept, bit for bit
     assert "skipped" not in text and "object 0: unusable init" in text
     assert first.read_bytes() == before
+
+
+# ----------------------------------------------------------------------------- --method icp / none
+# (what `catre baseline icp|none` ran: that command is gone, tests/test_baseline_stub.py)
+
+
+def test_refine_method_none_reproduces_the_init(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    """A results-format init needs no --data and comes back array for array; a JSON init takes its
+    ground truth from --data, and without it is refused naming it."""
+    data, init_dir, js = dataset
+    out = tmp_path / "none"
+    assert (
+        main(["refine", "--method", "none", "--init", str(init_dir), "--out", str(out), "--no-progress"]) == 0
+    )
+    assert "copied the inits of 2 frames" in capsys.readouterr().out
+    src, got = _raw(init_dir), _raw(out)
+    assert sorted(got) == sorted(src)
+    added = ("refine_", "pred_RTs_iter", "pred_scales_iter")
+    for name, d in got.items():
+        a = src[name]
+        assert list(a) == [k for k in d if not k.startswith(added)]
+        for k in a:
+            if isinstance(a[k], np.ndarray):
+                np.testing.assert_array_equal(a[k], d[k])
+                assert a[k].dtype == d[k].dtype
+            else:
+                assert a[k] == d[k]
+        assert d["refine_info"]["method"] == "none" and d["refine_ok"].all()
+    out_js = tmp_path / "none_js"
+    assert main(["refine", "--method", "none", "--data", str(data), "--init", str(js), "--out", str(out_js),
+                 "--no-progress"]) == 0  # fmt: skip
+    inits = read_init_json(js)
+    for r in read_results_dir(out_js):
+        objs = inits[r.frame_id]
+        assert len(r.pred) == len(objs) and len(r.gt) > 0
+        for p, o in zip(r.pred, objs, strict=True):
+            np.testing.assert_allclose(p.R, o.R, atol=1e-12)
+            np.testing.assert_allclose(p.t, o.t, atol=1e-12)
+            np.testing.assert_allclose(p.size, o.size, rtol=1e-7)  # cbrt(det(sR)) of float32 rotations
+            assert p.score == pytest.approx(o.score, rel=1e-6)  # float32 in results files
+    capsys.readouterr()
+    assert main(["refine", "--method", "none", "--init", str(js), "--out", str(tmp_path / "x"),
+                 "--no-progress"]) == 1  # fmt: skip
+    err = capsys.readouterr().err
+    assert "catre refine: error: none needs data" in err and "JSON init" in err and "Traceback" not in err
+
+
+def test_refine_method_icp_takes_the_icp_options_and_n_points(
+    dataset: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    pytest.importorskip("open3d")
+    data, init_dir, js = dataset
+    for init, method in ((js, "point"), (init_dir, "point-scale"), (init_dir, "plane")):
+        out = tmp_path / f"{method}_{init.suffix or 'dir'}"
+        icp = ["--method", "icp", "--icp-method", method, "--icp-max-iter", "20", "--n-points", "128"]
+        io = ["--data", str(data), "--init", str(init), "--out", str(out), "--no-progress"]
+        assert main(["refine", *icp, "--seed", "3", *io]) == 0
+        got = _raw(out)
+        assert len(got) == len(list_frames(data))
+        for d in got.values():
+            assert d["refine_info"]["method"] == f"icp-{method}"
+            assert d["refine_info"]["n_obs"] == 128 and d["refine_info"]["seed"] == 3
+            assert d["refine_ok"].all()
+            assert not np.array_equal(d["pred_RTs"], d["pred_RTs_iter"][0])  # ICP moved them
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--method", "catre", "--n-points", "64"], "--n-points: only for --method icp, not --method catre"),
+        (["--method", "none", "--n-points", "64"], "--n-points: only for --method icp"),
+        (["--method", "none", "--ckpt", "net.pt"], "--ckpt: a model option; --method none uses no model"),
+        (["--method", "icp", "--n-points", "0"], "--n-points must be >= 1"),
+        (["--method", "icp", "--icp-max-iter", "0"], "--icp-max-iter must be >= 1"),
+        (["--method", "icp", "--no-data"], "--data is required with --method icp"),
+        (["--method", "catre", "--no-data"], "--data is required with --method catre"),
+        (
+            ["--method", "none", "--preset", "fast"],
+            "--preset: CATRE options; --method none does not take them",
+        ),
+    ],
+)
+def test_refine_method_flags_that_mean_nothing_are_refused(
+    tmp_path: Path, extra: list[str], message: str, capsys
+) -> None:
+    data = [] if "--no-data" in extra else ["--data", str(tmp_path)]
+    extra = [x for x in extra if x != "--no-data"]
+    argv = ["refine", *data, "--init", str(tmp_path), "--out", str(tmp_path / "o"), *extra]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert f"catre refine: error: {message}" in err and "Traceback" not in err
+
+
+def test_refine_help_says_what_the_model_options_are_for(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["refine", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "The model and refinement options apply to --method catre" in text
+    assert "--method none uses no model" in text and "--n-points N" in text
+
+
+def test_refine_dataset_never_writes_into_or_over_its_inputs(dataset: tuple[Path, Path, Path]) -> None:
+    from catre.baselines import NoRefiner
+    from catre.pipeline import refine_dataset
+
+    data, init_dir, js = dataset
+    files = [p for p in sorted(data.parent.rglob("*")) if p.is_file()]
+    before = {p: p.read_bytes() for p in files}
+    cases = [(init_dir, init_dir, "is the input --init"), (init_dir, data, "is the input --data"),
+             (init_dir, data / "scene_1" / "o", "lies inside the input --data"),
+             (js, js.parent, "contains the input --init")]  # fmt: skip
+    for init, out, words in cases:
+        for flags in ({"overwrite": True}, {"resume": True}, {}):
+            with pytest.raises(ValueError, match=rf"^--out {re.escape(str(out))} {words} "):
+                refine_dataset(data, init, out, NoRefiner(), progress=False, **flags)
+    assert not (data / "scene_1" / "o").exists()
+    assert {p: p.read_bytes() for p in files} == before
+    assert [p for p in sorted(data.parent.rglob("*")) if p.is_file()] == files
+
+
+def test_resume_refuses_results_of_other_settings(
+    dataset: tuple[Path, Path, Path], tmp_path: Path, capsys
+) -> None:
+    """--resume after a run of another method (or options) is refused, naming the file and the
+    setting; nothing in --out changes. The same settings resume."""
+    data, init_dir, _ = dataset
+    out = tmp_path / "out"
+    base = ["refine", "--data", str(data), "--init", str(init_dir), "--out", str(out), "--no-progress"]
+    assert main([*base, "--method", "none"]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main([*base, *SMALL[:3], "--resume"]) == 1
+    err = capsys.readouterr().err
+    assert "--resume: " in err and "results_test_" in err and "method 'none' (now 'catre')" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert main([*base, "--method", "none", "--resume"]) == 0  # the same settings: kept, counted

@@ -409,3 +409,19 @@ def test_reader_returns_what_synth_wrote(tmp_path: Path) -> None:
         np.testing.assert_allclose(o.t, lab["translations"][i], atol=1e-6)
         np.testing.assert_allclose(o.size, np.asarray(lab["size"][i]) * lab["scales"][i], atol=1e-6)
         assert o.handle_visible == bool(lab["handle_visibility"][i])
+
+
+def test_an_interrupted_frame_write_leaves_no_temporary_file(tmp_path: Path, monkeypatch) -> None:
+    """Ctrl-C between a frame's files: neither the frame (no meta file) nor a ``.tmp`` is left."""
+    from catre.data.sim import synth
+
+    cfg = SynthConfig(min_objects=1, max_objects=1)
+    frame = render_frame(make_scene(3, 1, cfg), 0, 3, cfg)
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(synth.pickle, "dumps", interrupt)  # after the four PNGs were written
+    with pytest.raises(KeyboardInterrupt):
+        synth.write_frame(frame, tmp_path / "scene_1", 0)
+    assert sorted(p.name for p in (tmp_path / "scene_1").iterdir()) == []

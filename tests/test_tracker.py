@@ -81,6 +81,25 @@ def test_tracker_carries_state_over_several_objects(sequence: Path) -> None:
     assert tr.states[next(iter(out1))].n_updates == 2
 
 
+def test_one_bad_init_is_that_objects_no_init_naming_its_key(sequence: Path) -> None:
+    """A NaN init (or a reflection) fails that object only, and its message names the key; the
+    other objects are initialised as usual and the Intrinsics of another image size is refused."""
+    f0 = _frames(sequence, 1)[0]
+    tr = Tracker(catre.Refiner(identity_model()), iters=1, motion="none")
+    masks = {o.inst_id: f0.mask == o.inst_id for o in f0.objects}
+    cats = {o.inst_id: o.category for o in f0.objects}
+    inits = {o.inst_id: (o.R, o.t, o.size) for o in f0.objects}
+    bad, good = f0.objects[0].inst_id, f0.objects[1].inst_id
+    inits[bad] = (f0.objects[0].R, f0.objects[0].t * np.nan, f0.objects[0].size)
+    out = tr.step(0, f0.depth, f0.intrinsics, masks, cats, inits)
+    assert out[bad].status == "no_init" and out[bad].R is None
+    assert f"inits[{bad!r}] is no usable pose: t contains NaN or inf" in out[bad].message
+    assert out[good].status == "initialized" and bad not in tr.states
+    other = dataclasses.replace(f0.intrinsics, width=f0.intrinsics.width * 2)
+    with pytest.raises(ValueError, match=r"^K is the camera of a"):
+        Tracker(tr.refiner, iters=1).step(0, f0.depth, other, masks, cats, inits)
+
+
 def test_tracker_reinitialises(sequence: Path) -> None:
     frames = _frames(sequence)
     f0, f3 = frames[0], frames[3]

@@ -75,7 +75,7 @@ def _case(tree: Path, tmp: Path, name: str) -> tuple[list[str], Path]:
         "refine --data": ["refine", "--data", str(data), "--init", str(tree / "init"), "--out", out,
                           "--random-weights"],
         "track --init": ["track", "--data", str(data), "--init", str(init), "--out", out, "--random-weights"],
-        "baseline none --init": ["baseline", "none", "--init", str(init), "--out", out],
+        "refine --method none": ["refine", "--method", "none", "--init", str(init), "--out", out],
         "perturb --data": ["perturb", "--data", str(data), "--profile", "spd", "--out", out],
         "synth --models": ["synth", "--out", out, "--scenes", "1", "--models", str(tmp / "models.pkl")],
     }  # fmt: skip
@@ -85,7 +85,7 @@ def _case(tree: Path, tmp: Path, name: str) -> tuple[list[str], Path]:
 @pytest.mark.parametrize(
     "name",
     ["eval nocs", "eval nocs --compare", "eval tracking", "refine --init", "refine --data", "track --init",
-     "baseline none --init", "perturb --data", "synth --models"],
+     "refine --method none", "perturb --data", "synth --models"],
 )  # fmt: skip
 def test_every_entry_point_refuses_a_payload(tree: Path, tmp_path: Path, name: str, capsys) -> None:
     args, marker = _case(tree, tmp_path, name)

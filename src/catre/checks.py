@@ -188,11 +188,15 @@ def check_vec3(x: Any, name: str) -> np.ndarray:
 
 
 def check_device(device: str | torch.device, name: str = "device") -> torch.device:
-    """``torch.device(device)`` with a ``ValueError`` naming the argument for a bad string."""
+    """``torch.device(device)`` with a ``ValueError`` naming the argument for a bad string or for
+    a CUDA device on a machine without CUDA."""
     try:
-        return torch.device(device)
+        dev = torch.device(device)
     except (RuntimeError, TypeError) as exc:
         raise ValueError(f"{name} must be 'cpu', 'cuda' or 'cuda:N', got {device!r} ({exc})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{name}={str(device)!r} was requested but CUDA is not available (use 'cpu')")
+    return dev
 
 
 def check_count(value: Any, name: str, minimum: int = 1) -> int:
@@ -230,7 +234,7 @@ def check_model_points(model_points: Any, B: int, min_points: int = 8, name: str
     returned as ``(B, M, 3)`` float64 (one model broadcast to the B objects).
 
     Raises:
-        ValueError: naming ``name``: NaN/inf, a wrong shape, fewer than ``min_points`` points,
+        ValueError: naming ``name``: NaN/inf, a wrong shape, fewer than ``min_points`` (distinct) points,
             coordinates beyond :data:`MAX_DISTANCE` or a box side outside [:data:`MIN_SIZE`,
             :data:`MAX_SIZE`] (not metres, or a degenerate model).
     """
@@ -241,6 +245,13 @@ def check_model_points(model_points: Any, B: int, min_points: int = 8, name: str
     if m.shape[1] < min_points:
         n = m.shape[1]
         raise ValueError(f"{name} has {n} model point(s) per object; at least {min_points} are needed")
+    distinct = [len(np.unique(mb, axis=0)) for mb in m]  # repeated points are no shape
+    few = [b for b, n in enumerate(distinct) if n < min_points]
+    if few:
+        raise ValueError(
+            f"{name}: model {few[0]} has {distinct[few[0]]} distinct point(s) (of {m.shape[1]}); at "
+            f"least {min_points} distinct points are needed"
+        )
     if np.abs(m).max() > MAX_DISTANCE:
         far = np.abs(m).max()
         raise ValueError(f"{name}: model points reach {far:.4g} m from the model origin: give them in metres")

@@ -39,13 +39,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from catre.bench import format_table, run_benchmark
+    from catre.checks import check_device
+
+    check_device(args.device, "--device")  # before any model is loaded
 
     try:
         net = load_model(args)[0]
         named = args.pretrained or "shipped"
         weights = args.ckpt or args.official or ("random" if args.random_weights else named)
     except ValueError as exc:  # no shipped weights in this version: time random weights instead
-        if args.pretrained:  # a name the user gave that is not shipped
+        if args.pretrained or args.ckpt or args.official:  # weights the user named: their error
             raise
         from catre.model import build_model
 

@@ -41,8 +41,8 @@ def load_model(args: argparse.Namespace) -> tuple[CATRE, PretrainedEntry | None]
 
 def add_icp_args(p: argparse.ArgumentParser, prefix: str = "icp-") -> None:
     """The ICP baseline's options (:class:`catre.baselines.IcpRefiner`), as ``--{prefix}method``
-    etc. (``catre refine``: ``--icp-method``; ``catre baseline icp``: ``--method``); the parsed
-    values are ``args.icp_method``, ``icp_max_iter``, ``icp_direction``, ``icp_max_distance``."""
+    etc. (``catre refine``: ``--icp-method``); the parsed values are ``args.icp_method``,
+    ``icp_max_iter``, ``icp_direction``, ``icp_max_distance``."""
     g = p.add_argument_group("ICP (needs Open3D)")
     g.add_argument(
         f"--{prefix}method",
@@ -176,6 +176,16 @@ def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = 
         "preset's, 0.1; off in paper)",
     )
     icp.add_argument("--no-icp-finish", action="store_true", help="instance level: no ICP finish")
+    trim = g.add_mutually_exclusive_group()
+    trim.add_argument(
+        "--base-trim",
+        type=float,
+        metavar="FRAC",
+        help="category level: before every iteration, replace the observed points at the object's base "
+        "that lie off its prior's footprint by more than FRAC of its box diagonal (table points of a "
+        "leaking mask; default: the preset's)",
+    )
+    trim.add_argument("--no-base-trim", action="store_true", help="category level: no base trim")
     g.add_argument(
         "--precision",
         choices=("fp32", "bf16", "auto"),
@@ -213,6 +223,7 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
         "precision": args.precision,
         "early_exit": _early_exit(args),
         "icp_finish": getattr(args, "icp_finish", None),
+        "base_trim": getattr(args, "base_trim", None),
         "seed": getattr(args, "seed", None),
         "recrop": True if getattr(args, "recrop", False) else None,
         "remove_plane": True if getattr(args, "remove_plane", False) else None,
@@ -226,6 +237,8 @@ def refine_options(args: argparse.Namespace, default: str) -> RefineOptions:
         overrides["early_exit"] = None
     if getattr(args, "no_icp_finish", False):
         overrides["icp_finish"] = None
+    if getattr(args, "no_base_trim", False):
+        overrides["base_trim"] = None
     return get_options(preset, **overrides)
 
 
@@ -237,11 +250,11 @@ def _early_exit(args: argparse.Namespace) -> tuple[float, float] | None:
 def catre_flags_given(args: argparse.Namespace) -> list[str]:
     """The CATRE-only flags given on the command line (refused with a baseline method)."""
     names = {"preset": "--preset", "fit_gate": "--fit-gate", "draws": "--draws", "rot_iters": "--rot-iters",
-             "gate_init": "--gate-init", "precision": "--precision",
-             "early_exit": "--early-exit", "icp_finish": "--icp-finish"}  # fmt: skip
+             "gate_init": "--gate-init", "precision": "--precision", "early_exit": "--early-exit",
+             "icp_finish": "--icp-finish", "base_trim": "--base-trim"}  # fmt: skip
     given = [flag for k, flag in names.items() if getattr(args, k, None) is not None]
-    given += [f for k, f in (("no_early_exit", "--no-early-exit"), ("no_icp_finish", "--no-icp-finish"))
-              if getattr(args, k, False)]  # fmt: skip
+    given += [f for k, f in (("no_early_exit", "--no-early-exit"), ("no_icp_finish", "--no-icp-finish"),
+                             ("no_base_trim", "--no-base-trim")) if getattr(args, k, False)]  # fmt: skip
     return given
 
 
@@ -256,11 +269,12 @@ def icp_options(args: argparse.Namespace) -> dict[str, object]:
 
 
 def print_refine_report(rep: RefineReport) -> None:
-    """The end-of-run lines of ``catre refine`` / ``catre baseline``: counts, broken inputs,
-    uncovered inputs, speed."""
+    """The end-of-run lines of ``catre refine``: counts, broken inputs, uncovered inputs, speed."""
     unit = rep.unit
     where = rep.out
-    if rep.method == "none":
+    if rep.done == 0:
+        print(f"nothing was refined: no {unit} could be used, no results written to {where}")
+    elif rep.method == "none":
         print(f"copied the inits of {rep.done} {unit}s -> {where} (method none)")
     else:
         print(f"refined {rep.n_obj - rep.n_failed} of {rep.n_obj} objects in {rep.done} {unit}s -> {where} "
@@ -287,7 +301,9 @@ def print_refine_report(rep: RefineReport) -> None:
         print(f"  ... and {len(rep.notes) - 10} more notes")
     if rep.vis:
         print(f"wrote {len(rep.vis)} annotated {unit}(s) to {rep.vis[0].parent}")
-    if rep.method != "none":
+    if rep.method != "none" and (rep.n_obj == 0 or not rep.t_refine > 0):  # no rate to report
+        print("speed: n/a (nothing was refined)")
+    elif rep.method != "none":
         rate = rep.objects_per_s
         per_s = rep.done / rep.wall if rep.wall > 0 else float("nan")
         net = f"{rep.iters} iterations, {rep.device}, {rep.precision}"

@@ -4,7 +4,8 @@
 [--compare OTHER --labels A B]``: the NOCS protocol (:func:`catre.eval.nocs.evaluate_nocs`) on a
 directory of ``results_*.pkl`` files or one pickle holding a dict or a list of dicts. Prints the
 paper-style table; ``--json`` writes the summary in percent (with ``--compare``:
-``{label: summary}``).
+``{label: summary}``). A row that ``catre refine`` kept as an unusable init (``bad_init``, no pose)
+counts as a detection that matches nothing, and a note says how many.
 
 ``catre eval bop RESULTS.csv --data SPLIT_DIR --models MODELS_DIR ...``: the BOP19 protocol
 (AR of VSD, MSSD, MSPD) on a BOP results CSV; see :mod:`catre.cli.eval_bop`.
@@ -33,7 +34,12 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="evaluate predictions with a standard protocol")
+    p = sub.add_parser(
+        "eval",
+        help="evaluate predictions with a standard protocol",
+        description="Evaluate predictions with a standard protocol: nocs (category-level mAP of "
+        "results_*.pkl), tracking (catre track output) or bop (BOP19 AR of a results CSV).",
+    )
     protocols = p.add_subparsers(dest="protocol", metavar="PROTOCOL")
     n = protocols.add_parser(
         "nocs",
@@ -84,6 +90,16 @@ def _json_ready(x: Any) -> Any:
     return x
 
 
+def _check_outputs(args: argparse.Namespace, inputs: dict[str, Any]) -> None:
+    """Refuse a ``--json`` / ``--markdown`` / ``--plot-dir`` that is, lies in or holds an input."""
+    from catre.data.io import check_output_path
+
+    for flag in ("json", "markdown", "plot_dir"):
+        value = getattr(args, flag, None)
+        if value:
+            check_output_path(value, inputs, what="--" + flag.replace("_", "-"))
+
+
 def run(args: argparse.Namespace) -> int:
     from catre.data.formats.results import read_raw_results as load_raw_results
     from catre.data.inits.sources import missing_results
@@ -94,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.labels and not args.compare:
         raise ValueError("--labels needs --compare")
+    _check_outputs(args, {"RESULTS": args.results, "--compare": args.compare})
     paths = [args.results] if not args.compare else [args.compare, args.results]
     if args.compare:
         labels = (
@@ -117,6 +134,11 @@ def run(args: argparse.Namespace) -> int:
     table = summaries_table(dict(zip(labels, reports, strict=True)), per_class=args.per_class, fmt="text")
     print(table, end="")
     print("(average precision, %; NOCS protocol with the corrected 3D IoU)")
+    for lab, rep in zip(labels, reports, strict=True):
+        if rep.n_unposed:
+            print(f"note: {lab}: {rep.n_unposed} prediction(s) are inits that catre refine could not use "
+                  "(refine_reasons bad_init: kept as given, no pose): each counts as a detection that "
+                  "matches no gt")  # fmt: skip
     if args.markdown:
         md = summaries_table(dict(zip(labels, reports, strict=True)), per_class=args.per_class)
         print(f"wrote {atomic_write_text(args.markdown, md)}")
@@ -164,6 +186,7 @@ def run_tracking(args: argparse.Namespace) -> int:
     from catre.data.io import atomic_write_text
     from catre.eval.tracking import pair_tracking_results, tracking_table
 
+    _check_outputs(args, {"RESULTS": args.results})
     res = Path(args.results)
     if res.is_dir() and any(res.glob("results_*.pkl")) and not (res / "tracking_metrics.json").is_file():
         print(f"warning: {res} has no tracking_metrics.json: the catre track run that wrote it did not "

@@ -18,7 +18,12 @@ __all__ = ["add_bop_parser", "run_bop"]
 
 def add_bop_parser(protocols: argparse._SubParsersAction) -> None:
     """Add ``bop`` to ``catre eval``'s protocol sub-parsers."""
-    b = protocols.add_parser("bop", help="BOP19 protocol (AR of VSD, MSSD, MSPD) on a BOP results CSV")
+    b = protocols.add_parser(
+        "bop",
+        help="BOP19 protocol (AR of VSD, MSSD, MSPD) on a BOP results CSV",
+        description="The BOP19 protocol on a BOP19 results CSV (poses in millimetres): average recall "
+        "of VSD, MSSD and MSPD and their mean AR, against the gt of a BOP split; with --add, ADD(-S).",
+    )
     b.add_argument("results", help="BOP19 results CSV (scene_id,im_id,obj_id,score,R,t,time)")
     b.add_argument("--data", required=True, help="BOP split directory with the gt (e.g. lmo/test)")
     b.add_argument("--models", required=True, help="models directory (models_info.json, obj_XXXXXX.ply)")
@@ -59,8 +64,17 @@ def _json_ready(x: Any) -> Any:
 
 
 def run_bop(args: argparse.Namespace) -> int:
-    from catre.data.io import atomic_write_text
+    from catre.data.io import atomic_write_text, check_output_path
     from catre.pipeline import evaluate_add, evaluate_bop
+
+    if args.json:
+        inputs = {
+            "RESULTS": args.results,
+            "--data": args.data,
+            "--models": args.models,
+            "--targets": args.targets,
+        }
+        check_output_path(args.json, inputs, what="--json")
 
     if args.no_ar and not args.add:
         raise ValueError("--no-ar needs --add (there would be nothing to report)")

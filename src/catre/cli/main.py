@@ -47,7 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra and not getattr(args, "takes_any_args", False):  # what parse_args() would say
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.extra_args = extra  # the removed commands' stubs name their replacement from them
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

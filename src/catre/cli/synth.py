@@ -71,6 +71,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _user_models(args: argparse.Namespace) -> tuple:
     from catre.data.sim.shapes import load_point_models, load_user_model, point_model_to_shape
 
+    meshes = [p for p in args.models if Path(p).suffix.lower() not in (".pkl", ".pickle")]
+    if args.model_category and not meshes:
+        raise ValueError("--model-category: the category of --models meshes; no mesh was given with --models")
     models = []
     for path in args.models:
         if Path(path).suffix.lower() in (".pkl", ".pickle"):

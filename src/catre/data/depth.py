@@ -27,15 +27,44 @@ __all__ = [
 ]
 
 
-def read_image(path: str | os.PathLike[str], what: str = "image") -> tuple[str, np.ndarray]:
-    """Read an image file as ``(Pillow mode, array)``; errors name the file and ``what`` it is."""
+#: Most pixels an image file may declare (a 8192 x 8192 image; depth and masks are at most a few
+#: megapixels). Larger ones are refused from the header, before anything is decoded: a small PNG
+#: can declare a huge image (a decompression bomb).
+MAX_IMAGE_PIXELS = 8192 * 8192
+
+
+def read_image(
+    path: str | os.PathLike[str], what: str = "image", mode: str | None = None
+) -> tuple[str, np.ndarray]:
+    """Read an image file as ``(Pillow mode, array)`` (converted to ``mode`` when given); errors
+    name the file and ``what`` it is.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: not a readable image, or one of more than :data:`MAX_IMAGE_PIXELS` pixels
+            (checked from the header, before decoding).
+    """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{what} not found: {p}")
     try:
         with Image.open(p) as im:
+            w, h = im.size
+            if w * h > MAX_IMAGE_PIXELS:
+                raise ValueError(
+                    f"{what} {p} declares {w} x {h} = {w * h} pixels, more than the {MAX_IMAGE_PIXELS} "
+                    "an image may have (a decompression bomb?); not decoded"
+                )
+            if mode is not None and im.mode != mode:
+                conv = im.convert(mode)
+                return conv.mode, np.asarray(conv)
             im.load()
             return im.mode, np.asarray(im)
+    except Image.DecompressionBombError as exc:  # Pillow's own bound, hit while opening
+        raise ValueError(
+            f"{what} {p} declares more pixels than the {MAX_IMAGE_PIXELS} an image may have (a "
+            f"decompression bomb?); not decoded: {exc}"
+        ) from None
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise ValueError(f"{what} {p} cannot be read as an image: {exc}") from exc
 
@@ -75,13 +104,22 @@ def load_depth(path: str | os.PathLike[str]) -> np.ndarray:
     )
 
 
-def intrinsics_params(K: np.ndarray | Intrinsics) -> tuple[float, float, float, float]:
+def intrinsics_params(
+    K: np.ndarray | Intrinsics, shape: tuple[int, ...] | None = None
+) -> tuple[float, float, float, float]:
     """``(fx, fy, cx, cy)`` from ``K: (3, 3)`` or an :class:`Intrinsics`.
 
     ValueError naming ``K`` for a wrong shape, NaN/inf, non-positive focal lengths, a skew, or a
-    last row other than ``(0, 0, 1)`` (a scaled or transposed matrix would give wrong points).
+    last row other than ``(0, 0, 1)`` (a scaled or transposed matrix would give wrong points);
+    and for an :class:`Intrinsics` whose ``(height, width)`` is not ``shape``, the depth image's
+    (the camera of another image size: every point would be wrong).
     """
     if isinstance(K, Intrinsics):
+        if shape is not None and tuple(shape[:2]) != (K.height, K.width):
+            raise ValueError(
+                f"K is the camera of a {K.width} x {K.height} image, the depth image is "
+                f"{shape[1]} x {shape[0]} (width x height); pass the intrinsics of this image"
+            )
         return K.fx, K.fy, K.cx, K.cy
     Km = np.asarray(K, dtype=np.float64)
     if Km.shape != (3, 3):
@@ -186,7 +224,7 @@ def backproject_pixels(
     """
     z = depth_metres(depth, depth_scale)
     m = as_mask(mask, z.shape)
-    return backproject_metres(z, intrinsics_params(K), m)
+    return backproject_metres(z, intrinsics_params(K, z.shape), m)
 
 
 def backproject(

@@ -632,3 +632,43 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     """:func:`atomic_write_bytes` of UTF-8 ``text``."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_output_path(
+    out: str | os.PathLike[str],
+    inputs: dict[str, str | os.PathLike[str] | None],
+    what: str = "--out",
+) -> Path:
+    """Refuse an output path that is, lies inside or contains one of ``inputs``; one rule for
+    every command that writes (with or without ``--overwrite``: no command writes into or over
+    what it reads).
+
+    Args:
+        out: the output file or directory.
+        inputs: the inputs by the name to report (an argument, e.g. ``"--data"``); None skipped.
+        what: the output's name in the message.
+
+    Returns:
+        ``Path(out)``.
+
+    Raises:
+        ValueError: ``out`` is, lies inside or contains an input (naming both).
+    """
+    o = Path(out).resolve()
+    for name, path in inputs.items():
+        if path is None:
+            continue
+        i = Path(path).resolve()
+        if o == i:
+            how = "is"
+        elif i in o.parents:
+            how = "lies inside"
+        elif o in i.parents:
+            how = "contains"
+        else:
+            continue
+        raise ValueError(
+            f"{what} {out} {how} the input {name} {path}: a command never writes into or over its "
+            "inputs; choose another output path"
+        )
+    return Path(out)

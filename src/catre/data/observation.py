@@ -262,9 +262,8 @@ def observe_object(
     assert m is not None
     t = check_vec3(t_init, "t_init")
     s = check_vec3(s_init, "s_init")
-    return _observe(
-        z, intrinsics_params(K), m, t, s, n_points, _as_rng(rng), ball, ball_ratio, ball_grow, ball_max_tries
-    )
+    intr = intrinsics_params(K, z.shape)
+    return _observe(z, intr, m, t, s, n_points, _as_rng(rng), ball, ball_ratio, ball_grow, ball_max_tries)
 
 
 @dataclass(frozen=True)
@@ -333,7 +332,7 @@ def observe_frame(
     if ball:
         _check_ball(ball_ratio, ball_grow, ball_max_tries)
     z = depth_metres(depth, depth_scale)
-    intr = intrinsics_params(K)
+    intr = intrinsics_params(K, z.shape)
     m = np.asarray(masks)
     if m.ndim == 2:
         if instance_ids is None:
@@ -422,7 +421,7 @@ def fit_support_plane(
         if ex.shape != z.shape:
             raise ValueError(f"exclude must have the depth's shape {z.shape}, got {ex.shape}")
         use &= ~ex
-    pts, _ = backproject_metres(z, intrinsics_params(K), use)
+    pts, _ = backproject_metres(z, intrinsics_params(K, z.shape), use)
     if len(pts) < 100:
         return None
     g = _as_rng(rng)

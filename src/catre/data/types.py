@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from .camera import Intrinsics
+from .depth import read_image
 
 __all__ = ["Frame", "ObjectAnnotation", "ReadReport"]
 
@@ -121,14 +121,7 @@ class Frame:
         if self._color is None:
             if self.color_path is None:
                 raise FileNotFoundError(f"frame {self.frame_id}: no colour image path")
-            p = Path(self.color_path)
-            if not p.is_file():
-                raise FileNotFoundError(f"colour image not found: {p}")
-            try:
-                with Image.open(p) as im:
-                    self._color = np.asarray(im.convert("RGB"))
-            except OSError as exc:
-                raise ValueError(f"colour image {p} cannot be read: {exc}") from exc
+            self._color = read_image(self.color_path, "colour image", mode="RGB")[1]
         return self._color
 
     @color.setter

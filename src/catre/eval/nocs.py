@@ -32,6 +32,13 @@ so the mean is NaN too; its pose APs are 0 (no prediction survives the IoU-0.1 f
 class counts in the mean, so a test set that lacks a class gets a lower mean. Class ids outside
 1..6 are ignored, as there.
 
+A prediction whose pose is no pose (NaN/inf, ``det <= 0``, not a scaled rotation, a non-positive
+size, a last row other than ``[0, 0, 0, 1]``) is refused, unless its file reports it as an init
+that ``catre refine`` could not use and kept as given (``refine_reasons`` ``"bad_init"``,
+:func:`catre.data.formats.results.bad_init_flags`): such a row is an unrefined detection, so it
+counts at its score as a detection that matches no gt (a false positive, as a NaN box is in SPD's
+code), and :attr:`NocsReport.n_unposed` counts it.
+
 Variant ``"catre"`` (default) is CATRE's code; ``"spd"`` is SPD's ``lib/utils.py`` with the IoU
 corrected. They differ only in the symmetric rotation error: CATRE does not clip the y-axis
 cosine, so a cosine that rounds past +-1 gives NaN, which passes every degree threshold and sorts
@@ -48,6 +55,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ..data.formats.results import bad_init_flags, pose_problem
 from ..geometry.boxes import BOX_CORNER_SIGNS
 from ..geometry.symmetry import CATEGORIES, is_symmetric
 
@@ -383,7 +391,8 @@ _LAST_ROW = np.array([0, 0, 0, 1])
 
 
 def _image_arrays(d: Mapping[str, Any], k: int) -> dict[str, np.ndarray]:
-    """Validated arrays of image ``k`` (dtypes untouched; empty arrays reshaped)."""
+    """Validated arrays of image ``k`` (dtypes untouched; empty arrays reshaped), and
+    ``pred_unposed (P,)`` bool: the flagged predictions that are no pose (module doc)."""
     if not isinstance(d, Mapping):
         raise ValueError(f"results[{k}]: expected a dict, got {type(d).__name__}")
     out: dict[str, np.ndarray] = {}
@@ -405,18 +414,36 @@ def _image_arrays(d: Mapping[str, Any], k: int) -> dict[str, np.ndarray]:
                 a = a.reshape((0, *tail))
             if a.shape != (n, *tail):
                 raise ValueError(f"results[{k}]: {key} has shape {a.shape}, expected {(n, *tail)}")
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"results[{k}]: {key} contains NaN or inf")
             out[key] = a
         RTs, scales = out[f"{side}_RTs"], out[f"{side}_scales"]
-        if n:
+        unposed = _unposed(d, RTs, scales) if side == "pred" else np.zeros(n, dtype=bool)
+        for key in (x for x in _TAILS if x.startswith(side)):
+            a = out[key][~unposed] if key in (f"{side}_RTs", f"{side}_scales") else out[key]
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"results[{k}]: {key} contains NaN or inf")
+        RTs, scales = RTs[~unposed], scales[~unposed]
+        if len(RTs):
             if not np.all(RTs[:, 3, :] == _LAST_ROW):
                 raise ValueError(f"results[{k}]: {side}_RTs must end with the row [0, 0, 0, 1]")
             if not np.all(np.linalg.det(RTs[:, :3, :3].astype(np.float64)) > 0):
                 raise ValueError(f"results[{k}]: {side}_RTs rotation blocks must have det > 0")
             if not np.all(scales > 0):
                 raise ValueError(f"results[{k}]: {side}_scales must be positive")
+        if side == "pred":
+            out["pred_unposed"] = unposed
     out["gt_class_ids"] = out["gt_class_ids"].astype(np.int32)
+    return out
+
+
+def _unposed(d: Mapping[str, Any], RTs: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """``(P,)`` bool: the predictions ``d`` reports as unusable inits kept as given whose pose is
+    no pose; any other pose is checked (and refused) as always."""
+    flagged = bad_init_flags(d, len(RTs))
+    out = np.zeros(len(RTs), dtype=bool)
+    for i in np.flatnonzero(flagged):
+        with np.errstate(invalid="ignore"):
+            last_row_ok = bool(np.all(RTs[i, 3, :] == _LAST_ROW))
+        out[i] = not last_row_ok or pose_problem(RTs[i], scales[i]) is not None
     return out
 
 
@@ -437,6 +464,8 @@ class NocsReport:
         n_gt: (6,) gt objects per class; n_pred: (6,) predictions per class.
         n_images: images evaluated.
         variant: the reference variant (see the module doc).
+        n_unposed: predictions that are unusable inits kept as given (``refine_reasons``
+            ``bad_init``) with no pose: counted in ``n_pred``, each a detection matching nothing.
     """
 
     iou_thresholds: list[float]
@@ -449,6 +478,7 @@ class NocsReport:
     n_images: int
     variant: str = "catre"
     classes: tuple[str, ...] = field(default=CATEGORIES)
+    n_unposed: int = 0
 
     def _row(self, category: str | None) -> int:
         if category is None or category == "mean":
@@ -517,7 +547,9 @@ def evaluate_nocs(
 
     Raises:
         ValueError: a missing key, a wrong shape, NaN/inf, an ``RT`` whose last row is not
-            ``[0, 0, 0, 1]`` or whose rotation block has ``det <= 0``, non-positive scales.
+            ``[0, 0, 0, 1]`` or whose rotation block has ``det <= 0``, non-positive scales; not
+            for a prediction the file reports as an unusable init (module doc), which counts as
+            a detection that matches nothing.
     """
     if variant not in ("catre", "spd"):
         raise ValueError(f"variant must be 'catre' or 'spd', got {variant!r}")
@@ -538,6 +570,7 @@ def evaluate_nocs(
     pose_m: list[list[np.ndarray]] = [[] for _ in range(C)]
     pose_s: list[list[np.ndarray]] = [[] for _ in range(C)]
     n_gt, n_gt_pose, n_pred = np.zeros(C, int), np.zeros(C, int), np.zeros(C, int)
+    n_unposed = 0
 
     for k, d in enumerate(results):
         a = _image_arrays(d, k)
@@ -552,8 +585,14 @@ def evaluate_nocs(
             scores = a["pred_scores"][p]
             order = np.argsort(scores)[::-1]
             pred_RTs, pred_scales, scores = a["pred_RTs"][p][order], a["pred_scales"][p][order], scores[order]
+            unposed = a["pred_unposed"][p][order]
+            if unposed.any():  # a unit box stands in for the arithmetic; the row then matches nothing
+                pred_RTs, pred_scales = pred_RTs.copy(), pred_scales.copy()
+                pred_RTs[unposed], pred_scales[unposed] = np.eye(4), 1.0
+                n_unposed += int(unposed.sum())
 
             overlaps = iou_matrix(pred_RTs, pred_scales, gt_RTs, gt_scales, gt_sym)
+            overlaps[unposed] = -1.0  # below the reference's score_threshold cut: never matched
             pm, gm = match_iou(overlaps, match_thr)
             iou_m[c].append(pm[[match_thr.index(t) for t in iou_thr]])
             iou_s[c].append(scores)
@@ -591,4 +630,5 @@ def evaluate_nocs(
         n_pred=n_pred,
         n_images=len(results),
         variant=variant,
+        n_unposed=n_unposed,
     )

@@ -1,6 +1,6 @@
 """catre.pipeline: whole runs over data sets, each a plain function returning a typed report.
 
-- :func:`refine_dataset` (``catre refine``, ``catre baseline``): a NOCS-layout data set, any
+- :func:`refine_dataset` (``catre refine``, every ``--method``): a NOCS-layout data set, any
   method (:func:`make_refiner`: CATRE, ICP, none) on identical inputs.
 - :func:`refine_bop` / :func:`evaluate_bop` / :func:`evaluate_add` (``catre refine --format bop``,
   ``catre eval bop [--add]``).

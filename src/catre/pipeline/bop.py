@@ -62,13 +62,15 @@ from ..data.formats.bop import (
 )
 from ..data.formats.bop_results import (
     BopEstimate,
+    check_millimetres,
     group_by_image,
     read_bop_results,
     read_bop_targets,
     write_bop_results,
 )
 from ..data.inits.sources import InitFrame, prepare_output_dir, read_bop_inits
-from ..data.io import atomic_write_text
+from ..data.io import atomic_write_text, check_output_path
+from ..data.observation import FailReason
 from ..data.types import ReadReport
 from ..eval.bop import symmetry_transforms
 from ..eval.bop_protocol import BOP_ERRORS, BopObjectModel, BopReport, evaluate_image
@@ -210,14 +212,17 @@ class _BopRun:
                 self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, R, t, res.seconds)
             else:  # not refined: the init, bit for bit
                 rep.failed.append(f"{f.frame_id}, obj_id {x.obj_id} (init row {o.index}): {res.errors[j]}")
-                self.rows[o.index] = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
+                if not o.error:  # a row that is no pose has no BOP19 form: reported, not written
+                    est = BopEstimate(scene_id, im_id, x.obj_id, x.score, x.R, x.t, res.seconds)
+                    self.rows[o.index] = est
             self.objects[o.index] = _object_entry(o.index, scene_id, im_id, x, res, j, ok)
         if len(rep.vis) < self.vis:
             try:
                 rep.vis.append(save_annotated(
                     vis_path(self.out_dir, f.frame_id), frame.color, frame.intrinsics,
                     gt=[(g.R, g.t, g.size) for g in frame.objects],
-                    init=[p for p, m in zip(zip(*res.init, strict=True), res.mask_source, strict=True) if m],
+                    init=[p for p, m, r in zip(zip(*res.init, strict=True), res.mask_source, res.reasons,
+                                               strict=True) if m and r != FailReason.BAD_INIT.value],
                     refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
                 ))  # fmt: skip
             except (ValueError, FileNotFoundError) as exc:
@@ -263,6 +268,7 @@ def _bop_info(
     """What ``refine_info.json`` holds: the settings, the counts and one entry per init row."""
     refiner, rep, objects = run.refiner, run.rep, run.objects
     n_failed_rows = sum(1 for o in objects if o and not o["ok"])
+    n_refined = sum(1 for o in objects if o and o["ok"])
     return {
         "format": "bop",
         "method": refiner.name,
@@ -288,7 +294,7 @@ def _bop_info(
             "images_broken": len(rep.broken),
             "init_rows": len(run.rows_in),
             "rows_written": len(run.rows),
-            "objects_refined": len(run.rows) - n_failed_rows,
+            "objects_refined": n_refined,
             "objects_not_refined": n_failed_rows,
             "not_refined_reasons": dict(Counter(o["reason"] for o in objects if o and not o["ok"])),
             "read_skips": dict(run.read_report.skipped),
@@ -330,6 +336,7 @@ def refine_bop(
         raise FileNotFoundError(f"--data directory not found: {split}")
     if not (models_dir / "models_info.json").is_file():
         raise FileNotFoundError(f"--models {models_dir}: models_info.json not found there")
+    check_output_path(out, {"--init": init, "--data": data, "--models": models})
     infos = load_models_info(models_dir / "models_info.json")
     names = parse_categories(categories, list(infos))
     frames, rows_in = read_bop_inits(init, infos, names)
@@ -342,11 +349,13 @@ def refine_bop(
                   objects=[{} for _ in rows_in])  # fmt: skip
     rep.wall = run_frames(frames, lambda f: f.frame_id, run.read, run.use, rep.broken,
                           desc=f"catre refine ({refiner.name})", unit="image", progress=progress)  # fmt: skip
+    rep.n_without_init = frames_without_init(lambda: len(list_bop_frames(split)), len(frames))
+    if rep.done == 0:  # every image skipped (reported in rep.broken): no results.csv to mislead
+        return rep
     write_bop_results(out_dir / "results.csv", [run.rows[i] for i in sorted(run.rows)])
     info = _bop_info(run, init, models_dir, prior, len(frames))
     atomic_write_text(out_dir / "refine_info.json", json.dumps(info, indent=2) + "\n")
     rep.n_failed = info["counts"]["objects_not_refined"]
-    rep.n_without_init = frames_without_init(lambda: len(list_bop_frames(split)), len(frames))
     return rep
 
 
@@ -487,6 +496,7 @@ def evaluate_bop(
         raise FileNotFoundError(f"--models directory not found: {models_dir}")
     errs = tuple(e for e in BOP_ERRORS if e in errors)
     ests = read_bop_results(results)
+    check_millimetres(ests, results)
     by_image = group_by_image(ests)
     scenes: dict[int, Any] = {}
 
@@ -568,6 +578,7 @@ def evaluate_add(
     if not split.is_dir():
         raise FileNotFoundError(f"--data directory not found: {split}")
     ests = read_bop_results(results)
+    check_millimetres(ests, results)
     by_image = group_by_image(ests)
     rows: list[tuple[int, float, float]] = []  # obj_id, error mm, diameter mm
     gts: dict[tuple[int, int], list[Any]] = {}

@@ -14,15 +14,21 @@ copied (gt_*, pred_scores, pred_bboxes, pred_class_ids, ...), plus
 - ``pred_RTs_iter (K+1, n, 4, 4)`` / ``pred_scales_iter (K+1, n, 3)``: index 0 the initial pose,
   then one entry per iteration (the layout :mod:`catre.eval.plots` reads);
 - ``refine_ok (n,)`` bool: False for objects that were *not* refined (no mask, empty mask, no
-  depth, too few points, diverged): they keep their initial pose everywhere; ``refine_errors``
-  (n strings, "" when refined) says why, ``refine_reasons`` (n strings) the reason's code;
+  depth, too few points, diverged, an init that is no pose): they keep their initial pose
+  everywhere; ``refine_errors`` (n strings, "" when refined) says why, naming the init's file and
+  entry for an unusable init, ``refine_reasons`` (n strings) the reason's code;
   ``refine_mask_source`` (n strings: ``own``, ``named``, ``box``, ``nearest`` or "") where each
   mask came from; ``refine_fit (n,)`` the fit score of each refined pose (share of its observed
   points near the posed prior, :func:`catre.geometry.fit.fit_score`; NaN where not refined);
-  ``refine_info`` a dict of settings.
+  ``refine_trimmed (n,)``, where the base trim ran, the share of each object's observed points it
+  replaced (NaN where not refined); ``refine_info`` a dict of settings.
 
 Frames whose inputs are broken (missing or unreadable files, shapes that disagree) are reported
-and skipped, and counted; nothing is guessed.
+and skipped, and counted; nothing is guessed. One init that is no pose (a NaN, a reflection, a
+rotation that is not orthonormal: ``bad_init``) refuses neither its frame nor the run: its row is
+written with the values as given (a NaN stays NaN, never a guessed pose), ``refine_ok`` False,
+and ``catre eval nocs`` counts it as a detection that matches nothing (a false positive at its
+score); every other object is refined exactly as it would be without it.
 """
 
 from __future__ import annotations
@@ -40,9 +46,16 @@ import numpy as np
 from ..baselines import IcpRefiner, NoRefiner
 from ..checks import check_pose
 from ..data.formats.nocs import list_frames, read_frame
-from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
+from ..data.formats.results import (
+    POSE_ERROR_KEY,
+    REFINE_REASONS_KEY,
+    ImageResult,
+    result_to_dict,
+    write_results_pkl,
+)
 from ..data.inits.sources import (
     InitFrame,
+    InitObject,
     init_masks,
     object_seed,
     output_name,
@@ -50,6 +63,7 @@ from ..data.inits.sources import (
     prepare_output_dir,
     read_inits,
 )
+from ..data.io import check_output_path, load_pickle
 from ..data.observation import FailReason
 from ..data.types import Frame, ObjectAnnotation
 from ..geometry.boxes import mask_box
@@ -161,6 +175,8 @@ class FrameOutcome:
         result: the :class:`~catre.refiner.FrameRefineResult`, None for "no refinement".
         icp: the instance-level ICP finish per object (:class:`~catre.refiner.IcpFinish`), None
             when it did not run.
+        trimmed: (B,) the share of each object's observed points the base trim replaced (NaN
+            where not refined), None when it did not run.
     """
 
     init: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -177,6 +193,7 @@ class FrameOutcome:
     result: FrameRefineResult | None = None
     fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
     icp: IcpFinish | None = None
+    trimmed: np.ndarray | None = None
 
 
 def refine_inits(
@@ -206,7 +223,7 @@ def refine_inits(
         raise ValueError(f"frame {inits.frame_id}: {refiner.name} needs the frame's depth and masks")
     tic = time.perf_counter()
     masks, how, gids, notes = init_masks(inits, frame, exclusive)
-    unusable = _unusable_inits(init)
+    unusable = _unusable_inits(objs, init)
     has = np.array([h is not None and i not in unusable for i, h in enumerate(how)], dtype=bool)
     sel = np.flatnonzero(has)
     ok = np.zeros(B, dtype=bool)
@@ -217,7 +234,7 @@ def refine_inits(
         errors[i], reasons[i] = f"unusable init: {why}", FailReason.BAD_INIT.value
     n_valid = np.zeros(B, dtype=np.int64)
     fit = np.full(B, np.nan)
-    icp = None
+    icp = trimmed = None
     hist: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [init]
     out = None
     if len(sel):
@@ -241,6 +258,9 @@ def refine_inits(
         n_valid[sel] = out.n_valid
         fit[sel] = out.fit
         icp = None if out.icp is None else out.icp.take(sel, B)
+        if out.trimmed is not None:
+            trimmed = np.full(B, np.nan)
+            trimmed[sel] = out.trimmed
         hist += _refined_history(init, sel, out)
     else:
         hist.append(init)
@@ -260,18 +280,57 @@ def refine_inits(
         out,
         fit,
         icp,
+        trimmed,
     )
 
 
-def _unusable_inits(init: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[int, str]:
-    """``{object index: why}`` of the inits that are no pose (:func:`catre.checks.check_pose`: a
-    size of 9 m, a translation in mm, a reflection), each checked on its own."""
+def _check_resumable(out_dir: Path, names: Sequence[str], info: Mapping[str, Any]) -> None:
+    """``--resume`` keeps only results written with this run's settings (method, options, weights,
+    init): kept files of another run would be reported as this one's."""
+    same = [k for k in info if k not in ("note", "notes")]
+    for name in names:
+        path = out_dir / name
+        if not path.is_file():
+            continue
+        kept = load_pickle(path)
+        old = kept.get("refine_info") if isinstance(kept, Mapping) else None
+        if not isinstance(old, Mapping):
+            raise ValueError(f"--resume: {path} records no refine_info; rerun with --overwrite")
+        diff = [k for k in same if _plain(old.get(k)) != _plain(info[k])]
+        if diff:
+            shown = ", ".join(f"{k} {old.get(k)!r} (now {info[k]!r})" for k in diff[:4])
+            raise ValueError(
+                f"--resume: {path} was written with other settings: {shown}; rerun with those settings, "
+                "or pass --overwrite"
+            )
+        return  # every file of a run records the same settings
+
+
+def _plain(x: Any) -> Any:
+    """Settings compared as written to a file (tuples as lists)."""
+    if isinstance(x, Mapping):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def _unusable_inits(
+    objs: Sequence[InitObject], init: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> dict[int, str]:
+    """``{object index: why}`` of the inits that are no pose, each checked on its own: the
+    reader's reason (:attr:`~catre.data.inits.sources.InitObject.error`: a NaN, a reflection, kept
+    as given), else :func:`catre.checks.check_pose`'s (a size of 9 m, a translation in mm). The
+    message names the init's file and entry."""
     bad = {}
-    for i in range(len(init[0])):
+    for i, o in enumerate(objs):
+        if o.error:
+            bad[i] = o.error
+            continue
         try:
             check_pose(init[0][i], init[1][i], init[2][i])
         except ValueError as exc:
-            bad[i] = str(exc)
+            bad[i] = f"{o.source}: {exc}" if o.source else str(exc)
     return bad
 
 
@@ -279,7 +338,8 @@ def _unrefined(
     inits: InitFrame, frame: Frame | None, exclusive: bool, init: tuple[np.ndarray, np.ndarray, np.ndarray]
 ) -> FrameOutcome:
     """The outcome of :class:`~catre.baselines.NoRefiner`: every object kept at its init, the
-    masks found only to be reported."""
+    masks found only to be reported; an init that is no pose is flagged as with any method, so
+    its row reads the same whichever method wrote it."""
     B = len(inits.objects)
     src = [""] * B
     gids: list[int | None] = [None] * B
@@ -287,7 +347,10 @@ def _unrefined(
     if frame is not None:
         _, how, gids, notes = init_masks(inits, frame, exclusive)
         src = [h or "" for h in how]
-    return FrameOutcome(init, init, [init, init], np.ones(B, bool), [""] * B, [""] * B, src, gids,
+    ok, errors, reasons = np.ones(B, bool), [""] * B, [""] * B
+    for i, why in _unusable_inits(inits.objects, init).items():
+        ok[i], errors[i], reasons[i] = False, f"unusable init: {why}", FailReason.BAD_INIT.value
+    return FrameOutcome(init, init, [init, init], ok, errors, reasons, src, gids,
                         np.zeros(B, np.int64), 0.0, notes, None, np.full(B, np.nan))  # fmt: skip
 
 
@@ -369,9 +432,11 @@ def _iteration_arrays(
 
 
 def _with_pose(obj: Any, R: np.ndarray, t: np.ndarray, s: np.ndarray) -> Any:
-    """A copy of ``obj`` with a new pose; the unchanged init (same values) stays bit-exact."""
+    """A copy of ``obj`` with a new pose; the unchanged init (same values, NaN included) stays
+    bit-exact."""
     o = copy.copy(obj)
-    if not (np.array_equal(R, obj.R) and np.array_equal(t, obj.t) and np.array_equal(s, obj.size)):
+    same = (np.array_equal(a, b, equal_nan=True) for a, b in ((R, obj.R), (t, obj.t), (s, obj.size)))
+    if not all(same):
         o.R, o.t, o.size = (np.asarray(v, np.float64) for v in (R, t, s))
     return o
 
@@ -391,7 +456,8 @@ def _output_result(inits: InitFrame, frame: Frame | None) -> tuple[Any, list[str
         )
         preds = [
             ObjectAnnotation(inst_id=i, category=o.category, class_id=o.class_id, R=o.R, t=o.t, size=o.s,
-                             handle_visible=o.handle_visible, bbox=o.box, score=o.score)
+                             handle_visible=o.handle_visible, bbox=o.box, score=o.score,
+                             extra={POSE_ERROR_KEY: o.error} if o.error else {})  # written as given
             for i, o in enumerate(inits.objects)
         ]  # fmt: skip
     for o, rec in zip(preds, inits.objects, strict=True):
@@ -423,7 +489,7 @@ def _read_dataset_inits(
     """The init frames and their output names; raises when they cannot be refined or written."""
     if root is not None and not root.is_dir():
         raise FileNotFoundError(f"data directory not found: {root}")
-    frames = read_inits(init)
+    frames = read_inits(init, bad_poses="keep")  # one bad init is reported, never the whole run refused
     if not frames:
         raise ValueError(f"init {init} holds no frames")
     none = isinstance(refiner, NoRefiner)
@@ -472,11 +538,13 @@ class _NocsRun:
             "pred_scales_iter": scales,
             "refine_ok": res.ok.copy(),
             "refine_errors": res.errors,
-            "refine_reasons": res.reasons,
+            REFINE_REASONS_KEY: res.reasons,
             "refine_mask_source": res.mask_source,
             "refine_fit": res.fit.copy(),
             "refine_info": {**self.info, "notes": sorted(set(fnotes))},
         }
+        if res.trimmed is not None:
+            extra["refine_trimmed"] = res.trimmed.copy()
         write_results_pkl(self.out_dir / name, result, extra)
         return frame, res, fnotes
 
@@ -491,11 +559,14 @@ class _NocsRun:
         if not isinstance(self.refiner, NoRefiner):
             rep.n_obj += len(res.ok)
             rep.n_failed += int((~res.ok).sum())
-            rep.failed += [f"{f.frame_id}, object {k}: {res.errors[k]}" for k in np.flatnonzero(~res.ok)]
+        # "none" fails only unusable inits: listed too, so no method hides one
+        rep.failed += [f"{f.frame_id}, object {k}: {res.errors[k]}" for k in np.flatnonzero(~res.ok)]
         if len(rep.vis) < self.vis and frame is not None:
+            posed = [p for p, r in zip(zip(*res.init, strict=True), res.reasons, strict=True)
+                     if r != FailReason.BAD_INIT.value]  # fmt: skip
             rep.vis.append(save_annotated(
                 vis_path(self.out_dir, f.frame_id), frame.color, frame.intrinsics,
-                gt=[(o.R, o.t, o.size) for o in frame.objects], init=list(zip(*res.init, strict=True)),
+                gt=[(o.R, o.t, o.size) for o in frame.objects], init=posed,
                 refined=[p for p, k in zip(zip(*res.final, strict=True), res.ok, strict=True) if k],
             ))  # fmt: skip
 
@@ -536,6 +607,7 @@ def refine_dataset(
     """
     root = _check_dataset_args(data, refiner, vis)
     iters = refiner.resolve_iters(iters)
+    check_output_path(out, {"--init": init, "--data": data})
     frames, names = _read_dataset_inits(root, init, refiner)
     out_dir = prepare_output_dir(out, overwrite, resume=resume)
     settings = refiner.settings()
@@ -547,8 +619,11 @@ def refine_dataset(
         "init": str(Path(init).resolve()),  # absolute: missing_results finds it from any folder
         "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
         "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
-        "[k] the pose after iteration k",
+        "[k] the pose after iteration k; an init that is no pose (refine_reasons bad_init: NaN, a "
+        "reflection) is kept as given and catre eval nocs counts it as a detection matching nothing",
     }
+    if resume:
+        _check_resumable(out_dir, names, info)
     run = _NocsRun(refiner, root, out_dir, iters, info, rep, vis, resume)
     rep.wall = run_frames(
         list(zip(frames, names, strict=True)), lambda item: item[0].frame_id, run.read, run.use,

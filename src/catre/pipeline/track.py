@@ -40,7 +40,7 @@ import numpy as np
 from ..data.formats.nocs import list_frames, read_frame
 from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
 from ..data.inits.sources import InitFrame, assign_gt, frame_key, prepare_output_dir, read_inits, results_name
-from ..data.io import atomic_write_text
+from ..data.io import atomic_write_text, check_output_path
 from ..data.types import Frame, ObjectAnnotation
 from ..eval.tracking import pair_tracking_results
 from ..geometry.transforms import srt_from_pose
@@ -318,6 +318,7 @@ def track_sequences(
     if refiner.instance:
         raise ValueError(f"{refiner.name} is an instance-level refiner; tracking needs a category-level one")
     iters = refiner.resolve_iters(iters)
+    check_output_path(out, {"--data": data, "--init": init})
     root, seqs = sequences(data)
     rep = TrackRunReport(Path(out), sequences=len(seqs))
     by_key = _read_track_inits(init, data, seqs, rep)

@@ -31,6 +31,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..checks import check_pose
 from ..data.camera import Intrinsics
 from ..data.depth import as_mask, backproject_metres, depth_metres, intrinsics_params
 from ..geometry.registration import voxel_downsample
@@ -124,7 +125,8 @@ class TrackUpdate:
         status: ``"initialized"`` (refined from a supplied init), ``"tracked"`` (refined from the
             previous frame's estimate), ``"lost"`` (observation failed or the pose diverged: the
             pose is the init of this frame, not refined; the next frame re-initialises) or
-            ``"no_init"`` (needed an init and none was supplied: no pose at all).
+            ``"no_init"`` (needed an init and none was supplied, or the one supplied is no pose
+            (NaN, a reflection...; the message names its key): no pose at all).
         R, t, s: (3, 3), (3,), (3,) the estimate (None for ``no_init``).
         init: the init this frame started from (None for ``no_init``).
         history: per-iteration ``(R, t, s)`` (empty unless refined).
@@ -260,7 +262,7 @@ class Tracker:
         motion = None
         if self.camera is not None:
             z = depth_metres(depth, depth_scale)
-            intr = intrinsics_params(K)
+            intr = intrinsics_params(K, z.shape)
             # every object's depth now, for the motion check of this frame and the next (every
             # pixel: with every 2nd, 9 % fewer static objects passed the check on seq_val)
             seen = {k: backproject_metres(z, intr, as_mask(masks[k], z.shape))[0] for k in masks}
@@ -287,6 +289,13 @@ class Tracker:
                 if pose is None or cat is None:
                     missing = "init pose" if pose is None else "category"
                     out[key] = TrackUpdate("no_init", message=f"{reason}; no {missing} supplied")
+                    self.states.pop(key, None)
+                    continue
+                try:  # one bad init is that object's failure, not the frame's
+                    check_pose(*pose)
+                except (TypeError, ValueError) as exc:
+                    msg = f"{reason}; inits[{key!r}] is no usable pose: {exc}"
+                    out[key] = TrackUpdate("no_init", message=msg)
                     self.states.pop(key, None)
                     continue
             keys.append(key)

@@ -190,6 +190,8 @@ def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
             raise ValueError(f"override {ov!r} is not of the form section.key=value")
         key, raw = ov.split("=", 1)
         parts = key.strip().split(".")
+        if any(not part.strip() for part in parts):
+            raise ValueError(f"override {ov!r}: empty key (expected section.key=value, e.g. optim.lr=1e-3)")
         node = d
         for p in parts[:-1]:
             node = node.setdefault(p, {})

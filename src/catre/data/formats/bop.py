@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from ...checks import check_id, check_rotations
 from ..camera import Intrinsics
-from ..depth import load_depth
+from ..depth import load_depth, read_image
 from ..io import load_json
 from ..priors import fps_prior, resolve_prior
 from ..types import Frame, ObjectAnnotation, ReadReport
@@ -554,13 +553,7 @@ def read_bop_frame(
 
 
 def _read_binary_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    if not path.is_file():
-        raise FileNotFoundError(f"mask image not found: {path}")
-    try:
-        with Image.open(path) as im:
-            arr = np.asarray(im)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise ValueError(f"mask image {path} cannot be read: {exc}") from exc
+    _, arr = read_image(path, "mask image")
     if arr.ndim == 3:
         arr = arr[..., 0]
     if arr.shape != shape:

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +31,7 @@ __all__ = [
     "BOP_CSV_HEADER",
     "BopEstimate",
     "BopTarget",
+    "check_millimetres",
     "group_by_image",
     "read_bop_results",
     "read_bop_targets",
@@ -159,6 +160,24 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
             )
         out.append(BopEstimate(scene_id, im_id, obj_id, score, R, t, time))
     return out
+
+
+def check_millimetres(estimates: Sequence[BopEstimate], path: str | os.PathLike[str]) -> None:
+    """Refuse a results CSV whose translations are metres: objects a median of under 10 mm in front
+    of the camera are metres read as mm (no camera sees that close); refining or scoring them
+    would report wrong poses. One check for every reader (refine, eval).
+
+    Raises:
+        ValueError: naming ``path``, when the median z of ``estimates`` is under 10 (mm).
+    """
+    if not estimates:
+        return
+    z = float(np.median([e.t[2] for e in estimates]))
+    if z < 10.0:
+        raise ValueError(
+            f"{path}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "
+            "CSVs hold t in mm (multiply by 1000)"
+        )
 
 
 def _num(x: float) -> str:

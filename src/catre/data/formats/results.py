@@ -11,6 +11,12 @@ bit-for-bit from their source arrays.
 "scale_est" (absolute size), "bbox_est" (x1, y1, x2, y2), "score", "mug_handle",
 "segmentation" (COCO RLE)}, ...]}``.
 
+A prediction whose pose is no pose (NaN/inf, a reflection, a block that is not a scaled rotation,
+a non-positive size) is refused by default; ``bad_poses="keep"`` (the init readers of
+``catre refine``) keeps it with its values as given and the reason in
+``extra[POSE_ERROR_KEY]``, and ``bad_poses="flagged"`` (the evaluation) keeps only those the file
+itself reports as unusable inits (:func:`bad_init_flags`): one bad object never refuses a run.
+
 Only formats live here; pose conversions are :func:`catre.geometry.transforms.pose_from_srt` /
 :func:`~catre.geometry.transforms.srt_from_pose`.
 """
@@ -37,13 +43,19 @@ from ...geometry.rotations import is_rotation
 from ...geometry.symmetry import CATEGORIES
 from ...geometry.transforms import pose_from_srt
 from ..io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
+from ..observation import FailReason
 from ..types import ObjectAnnotation, ReadReport
 
 __all__ = [
     "MAX_RLE_PIXELS",
+    "POSE_ERROR_KEY",
+    "REFINE_REASONS_KEY",
+    "BadPoses",
     "ImageResult",
+    "bad_init_flags",
     "decode_rle",
     "encode_rle",
+    "pose_problem",
     "read_init_json",
     "read_results_dir",
     "read_results_pkl",
@@ -70,6 +82,12 @@ _DEFAULT_DTYPES: dict[str, np.dtype] = {
     "pred_RTs": np.dtype(np.float64),
     "pred_scales": np.dtype(np.float64),
 }
+#: Results-file key of the per-prediction failure codes ``catre refine`` writes ("" when refined).
+REFINE_REASONS_KEY = "refine_reasons"
+#: ``ObjectAnnotation.extra`` key of why a kept prediction's pose is no pose (``bad_poses="keep"``).
+POSE_ERROR_KEY = "pose_error"
+#: What a reader does with a prediction whose pose is no pose (module doc).
+BadPoses = Literal["refuse", "keep", "flagged"]
 #: Most pixels an RLE mask may have (4096 x 4096): a larger ``size`` is refused before decoding.
 MAX_RLE_PIXELS = 1 << 24
 
@@ -150,9 +168,10 @@ def _array(d: Mapping[str, Any], key: str, n: int | None, where: str) -> np.ndar
 
 
 def _objects(
-    d: Mapping[str, Any], prefix: str, where: str, report: ReadReport | None
+    d: Mapping[str, Any], prefix: str, where: str, report: ReadReport | None, bad_poses: BadPoses = "refuse"
 ) -> tuple[list[ObjectAnnotation], dict[str, np.dtype]]:
-    """Objects of one side (``gt`` or ``pred``) of a results dict."""
+    """Objects of one side (``gt`` or ``pred``) of a results dict; ``bad_poses`` (module doc)
+    applies to the predictions only: a gt that is no pose is always refused."""
     required = [f"{prefix}_class_ids", f"{prefix}_RTs", f"{prefix}_scales"]
     if prefix == "pred":
         required.append("pred_scores")
@@ -174,6 +193,7 @@ def _objects(
     elif "gt_handle_visibility" in d:
         hv = _array(d, "gt_handle_visibility", n, where)
         dtypes["gt_handle_visibility"] = hv.dtype
+    flagged = bad_init_flags(d, n) if prefix == "pred" and bad_poses == "flagged" else np.zeros(n, bool)
     out: list[ObjectAnnotation] = []
     for i in range(n):
         w = f"{where}: {prefix} entry {i}"
@@ -181,16 +201,10 @@ def _objects(
             cls = check_id(ids[i], f"{w}: {prefix}_class_ids")
             RT = np.asarray(RTs[i], dtype=np.float64)
             sc = np.asarray(scales[i], dtype=np.float64)
-            if not (np.all(np.isfinite(RT)) and np.all(np.isfinite(sc))):
-                raise ValueError(f"{w}: {prefix}_RTs / {prefix}_scales contain NaN or inf")
-            det = float(np.linalg.det(RT[:3, :3]))
-            if not det > 0:
-                raise ValueError(f"{w}: {prefix}_RTs rotation block has det {det:.4g} <= 0")
-            R, t, size = pose_from_srt(RT, sc)
-            if not bool(is_rotation(R, atol=ROTATION_ATOL)):
-                raise ValueError(f"{w}: {prefix}_RTs rotation block is not a scaled rotation")
-            if not np.all(size > 0):
-                raise ValueError(f"{w}: size {size.tolist()} must be positive")
+            problem = pose_problem(RT, sc, prefix)
+            if problem is not None and not (prefix == "pred" and (bad_poses == "keep" or flagged[i])):
+                raise ValueError(f"{w}: {problem}")
+            R, t, size, nocs_scale = _as_given(RT, sc)
             category = _category(cls, w)
             # a NaN score or box would be copied through refine and refused only by the evaluation
             if scores is not None and not np.isfinite(scores[i]):
@@ -204,6 +218,10 @@ def _objects(
                 raise
             report.skip(f"invalid_{prefix}", str(exc))
             continue
+        # The source arrays let an unchanged object be written back bit-for-bit.
+        extra: dict[str, Any] = {"nocs_scale": nocs_scale, "RT": RT, "scales": sc}
+        if problem is not None:  # kept as given, never refined: the reason travels with it
+            extra[POSE_ERROR_KEY] = f"{w}: {problem}"
         out.append(
             ObjectAnnotation(
                 inst_id=i,
@@ -215,28 +233,82 @@ def _objects(
                 handle_visible=bool(hv[i]) if hv is not None else True,
                 bbox=tuple(bboxes[i].tolist()) if bboxes is not None else None,
                 score=float(scores[i]) if scores is not None else None,
-                # The source arrays let an unchanged object be written back bit-for-bit.
-                extra={"nocs_scale": math.cbrt(det), "RT": RT, "scales": sc},
+                extra=extra,
             )
         )
     return out, dtypes
 
 
+def pose_problem(RT: np.ndarray, scales: np.ndarray, prefix: str = "pred") -> str | None:
+    """Why ``RT (4, 4)`` / ``scales (3,)`` of a results file are no pose, or None when they are one:
+    NaN / inf, a rotation block with ``det <= 0`` (a reflection), a block that is not a scaled
+    rotation (tolerance :data:`catre.checks.ROTATION_ATOL`), a non-positive size. ``prefix``
+    (``pred`` / ``gt``) names the keys in the message."""
+    RT, sc = np.asarray(RT, dtype=np.float64), np.asarray(scales, dtype=np.float64)
+    if not (np.all(np.isfinite(RT)) and np.all(np.isfinite(sc))):
+        return f"{prefix}_RTs / {prefix}_scales contain NaN or inf"
+    det = float(np.linalg.det(RT[:3, :3]))
+    if not det > 0:
+        return f"{prefix}_RTs rotation block has det {det:.4g} <= 0"
+    R, _, size = pose_from_srt(RT, sc)
+    if not bool(is_rotation(R, atol=ROTATION_ATOL)):
+        return f"{prefix}_RTs rotation block is not a scaled rotation"
+    if not np.all(size > 0):
+        return f"size {size.tolist()} must be positive"
+    return None
+
+
+def _as_given(RT: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """``(R, t, size, nocs_scale)`` of a results-file pose (:func:`pose_from_srt`), for any values:
+    where ``det <= 0`` or NaN the block is divided by ``|cbrt(det)|`` (1 when that is 0 or NaN), so a
+    kept bad pose stays what it was (a reflection stays one) and never raises."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        det = float(np.linalg.det(RT[:3, :3])) if np.all(np.isfinite(RT[:3, :3])) else math.nan
+    if det > 0:
+        R, t, size = pose_from_srt(RT, scales)
+        return R, t, size, math.cbrt(det)
+    scale = abs(math.cbrt(det)) if math.isfinite(det) and det != 0 else 1.0
+    return RT[:3, :3] / scale, RT[:3, 3].copy(), scales * scale, scale
+
+
+def bad_init_flags(d: Mapping[str, Any], n: int) -> np.ndarray:
+    """``(n,)`` bool: the predictions of results dict ``d`` that the file reports as unusable inits
+    kept as given (``d[REFINE_REASONS_KEY][i] == "bad_init"``, what ``catre refine`` writes). All
+    False without that key, or when it does not hold ``n`` entries (nothing is then trusted)."""
+    reasons = d.get(REFINE_REASONS_KEY)
+    flags = np.zeros(n, dtype=bool)
+    if isinstance(reasons, list | tuple | np.ndarray) and len(reasons) == n:
+        flags[:] = [str(r) == FailReason.BAD_INIT.value for r in reasons]
+    return flags
+
+
+def _check_bad_poses(bad_poses: str) -> None:
+    if bad_poses not in ("refuse", "keep", "flagged"):
+        raise ValueError(f"bad_poses must be 'refuse', 'keep' or 'flagged', got {bad_poses!r}")
+
+
 def result_from_dict(
-    d: Mapping[str, Any], source: str | os.PathLike[str] | None = None, report: ReadReport | None = None
+    d: Mapping[str, Any],
+    source: str | os.PathLike[str] | None = None,
+    report: ReadReport | None = None,
+    bad_poses: BadPoses = "refuse",
 ) -> ImageResult:
     """Parse one results dict (see module doc). ``report``: skip invalid objects into it instead
     of raising (skipped objects are then missing from a written-back file).
 
     Arrays must hold real numbers of the right shapes (a ``ValueError`` naming the key); per
-    object, a class id that is not a whole NOCS id, a NaN/inf pose, score or box, a handle flag
-    other than 0 / 1, or a pose that is not a scaled rotation is an invalid object."""
+    object, a class id that is not a whole NOCS id, a NaN/inf score or box, a handle flag other
+    than 0 / 1, or a pose that is no pose (:func:`pose_problem`) is an invalid object, except a
+    prediction's pose that ``bad_poses`` keeps: ``"keep"`` every such prediction, ``"flagged"``
+    those :func:`bad_init_flags` marks; a kept one has its values as given (``extra["RT"]``,
+    ``extra["scales"]`` written back bit for bit) and the reason in ``extra[POSE_ERROR_KEY]``."""
+    _check_bad_poses(bad_poses)
     src = Path(source) if source is not None else None
     where = str(src) if src is not None else "results dict"
     if not isinstance(d, Mapping):
         raise ValueError(f"{where}: expected a dict, got {type(d).__name__}")
     gt, dt_gt = _objects(d, "gt", where, report)
-    pred, dt_pred = _objects(d, "pred", where, report)
+    pred, dt_pred = _objects(d, "pred", where, report, bad_poses)
     image_path = d.get("image_path")
     image_path = str(image_path) if image_path is not None else None
     return ImageResult(
@@ -251,18 +323,25 @@ def result_from_dict(
     )
 
 
-def read_results_pkl(path: str | os.PathLike[str], report: ReadReport | None = None) -> ImageResult:
-    """Read one per-image ``results_*.pkl`` (use :func:`read_results_dir` for a list pickle)."""
+def read_results_pkl(
+    path: str | os.PathLike[str], report: ReadReport | None = None, bad_poses: BadPoses = "refuse"
+) -> ImageResult:
+    """Read one per-image ``results_*.pkl`` (use :func:`read_results_dir` for a list pickle);
+    ``bad_poses``: :func:`result_from_dict`."""
     p = Path(path)
     d = load_pickle(p)
     if isinstance(d, list):
         raise ValueError(f"{p} holds a list of {len(d)} results; read it with read_results_dir()")
-    return result_from_dict(d, p, report)
+    return result_from_dict(d, p, report, bad_poses)
 
 
-def read_results_dir(path: str | os.PathLike[str], report: ReadReport | None = None) -> list[ImageResult]:
+def read_results_dir(
+    path: str | os.PathLike[str], report: ReadReport | None = None, bad_poses: BadPoses = "refuse"
+) -> list[ImageResult]:
     """Read every ``results_*.pkl`` of a directory (natural order), or one pickle holding a dict
-    or a list of dicts. Each file may itself hold a list (SPD's ``compute_mAP`` accepts both)."""
+    or a list of dicts. Each file may itself hold a list (SPD's ``compute_mAP`` accepts both).
+    ``bad_poses``: :func:`result_from_dict`."""
+    _check_bad_poses(bad_poses)
     p = Path(path)
     if p.is_file():
         files = [p]
@@ -276,22 +355,25 @@ def read_results_dir(path: str | os.PathLike[str], report: ReadReport | None = N
     for f in files:
         d = load_pickle(f)
         items = d if isinstance(d, list) else [d]
-        out.extend(result_from_dict(item, f, report) for item in items)
+        out.extend(result_from_dict(item, f, report, bad_poses) for item in items)
     return out
 
 
 def _nocs_form(obj: ObjectAnnotation) -> tuple[np.ndarray, np.ndarray]:
     """``(RT (4, 4), scales (3,))`` of an object, from its source arrays when it is unchanged."""
     RT0, sc0 = obj.extra.get("RT"), obj.extra.get("scales")
-    if RT0 is not None and sc0 is not None and np.shape(RT0) == (4, 4):
-        R0, t0, s0 = pose_from_srt(np.asarray(RT0, np.float64), np.asarray(sc0, np.float64))
-        if np.array_equal(R0, obj.R) and np.array_equal(t0, obj.t) and np.array_equal(s0, obj.size):
+    if RT0 is not None and sc0 is not None and np.shape(RT0) == (4, 4) and np.shape(sc0) == (3,):
+        R0, t0, s0, _ = _as_given(np.asarray(RT0, np.float64), np.asarray(sc0, np.float64))
+        # equal_nan: a kept NaN init is unchanged too, and goes back as given
+        if all(np.array_equal(a, b, equal_nan=True) for a, b in ((R0, obj.R), (t0, obj.t), (s0, obj.size))):
             return np.asarray(RT0), np.asarray(sc0)
     # Keep the source's split of size into nocs_scale * scales when known (SPD's scales are not
     # unit-diagonal); otherwise the NOCS convention nocs_scale = box diagonal.
     scale = float(obj.extra.get("nocs_scale") or np.linalg.norm(obj.size))
     if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"object {obj.inst_id}: cannot write a non-positive size {obj.size.tolist()}")
+        if POSE_ERROR_KEY not in obj.extra:
+            raise ValueError(f"object {obj.inst_id}: cannot write a non-positive size {obj.size.tolist()}")
+        scale = 1.0  # a kept bad init (NaN size): its values as given, R and size unscaled
     RT = np.eye(4)
     RT[:3, :3] = scale * obj.R
     RT[:3, 3] = obj.t
@@ -476,7 +558,7 @@ def _is_finite_number(v: Any) -> bool:
 
 
 def _init_entry(
-    e: Any, where: str, categories: Mapping[int, str], rot_atol: float, inst: int
+    e: Any, where: str, categories: Mapping[int, str], rot_atol: float, inst: int, keep_bad: bool = False
 ) -> ObjectAnnotation:
     if not isinstance(e, Mapping):
         raise ValueError(f"{where}: expected an object, got {type(e).__name__}")
@@ -496,17 +578,10 @@ def _init_entry(
         raise ValueError(f"{where}: pose_est must be 3x4, got shape {pose.shape}")
     if size.shape != (3,):
         raise ValueError(f"{where}: scale_est must have 3 values, got shape {size.shape}")
-    if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(size))):
-        raise ValueError(f"{where}: pose_est / scale_est contain NaN or inf")
     R, t = pose[:, :3], pose[:, 3]
-    if not bool(is_rotation(R, atol=rot_atol)):
-        err = float(np.abs(R @ R.T - np.eye(3)).max())  # the metric of is_rotation
-        raise ValueError(
-            f"{where}: pose_est rotation is not orthonormal with det +1 "
-            f"(max |R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.4g}, tolerance {rot_atol})"
-        )
-    if not np.all(size > 0):
-        raise ValueError(f"{where}: scale_est must be positive, got {size.tolist()}")
+    problem = _init_pose_problem(R, t, size, rot_atol)
+    if problem is not None and not keep_bad:
+        raise ValueError(f"{where}: {problem}")
     bbox = None
     if e.get("bbox_est") is not None:
         b = e["bbox_est"]
@@ -525,6 +600,9 @@ def _init_entry(
         decode_rle(e["segmentation"], f"{where} segmentation") if e.get("segmentation") is not None else None
     )
     others = {k: v for k, v in e.items() if k not in _INIT_KEYS}
+    extra: dict[str, Any] = {"init_json": others} if others else {}
+    if problem is not None:  # kept as given, never refined: the reason travels with it
+        extra[POSE_ERROR_KEY] = f"{where}: {problem}"
     return ObjectAnnotation(
         inst_id=inst,
         category=categories[cls],
@@ -536,14 +614,30 @@ def _init_entry(
         bbox=bbox,  # type: ignore[arg-type]
         score=None if score is None else float(score),
         mask=mask,
-        extra={"init_json": others} if others else {},
+        extra=extra,
     )
+
+
+def _init_pose_problem(R: np.ndarray, t: np.ndarray, size: np.ndarray, rot_atol: float) -> str | None:
+    """Why an init JSON entry's ``pose_est`` / ``scale_est`` are no pose, or None."""
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.all(np.isfinite(size))):
+        return "pose_est / scale_est contain NaN or inf"
+    if not bool(is_rotation(R, atol=rot_atol)):
+        err = float(np.abs(R @ R.T - np.eye(3)).max())  # the metric of is_rotation
+        return (
+            f"pose_est rotation is not orthonormal with det +1 "
+            f"(max |R R^T - I| = {err:.3g}, det = {np.linalg.det(R):.4g}, tolerance {rot_atol})"
+        )
+    if not np.all(size > 0):
+        return f"scale_est must be positive, got {size.tolist()}"
+    return None
 
 
 def read_init_json(
     path: str | os.PathLike[str],
     categories: Mapping[int, str] | None = None,
     rot_atol: float = ROTATION_ATOL,
+    bad_poses: Literal["refuse", "keep"] = "refuse",
 ) -> dict[str, list[ObjectAnnotation]]:
     """Read the reference init-pose JSON -> ``{frame_id: [ObjectAnnotation, ...]}``.
 
@@ -553,12 +647,19 @@ def read_init_json(
     segmentation ``(H, W)`` bool (None when absent). Unknown entry keys go to
     ``extra["init_json"]`` and are written back.
 
+    ``bad_poses="keep"``: an entry whose pose is no pose (NaN/inf, a rotation that is not
+    orthonormal with det +1 within ``rot_atol``, a non-positive size) is kept with its values as
+    given and the reason (naming the file and the entry) in ``extra[POSE_ERROR_KEY]``.
+
     Raises:
-        FileNotFoundError / ValueError naming the file and the entry (NaN/inf, a non-orthonormal
-        rotation beyond ``rot_atol``, non-positive sizes, an obj_id that is not a known whole
-        number, a ``mug_handle`` other than 0 / 1, strings or bools where numbers belong, a bad
-        RLE or one larger than :data:`MAX_RLE_PIXELS`), or a file nested too deeply to parse.
+        FileNotFoundError / ValueError naming the file and the entry (with ``"refuse"``: NaN/inf, a
+        non-orthonormal rotation beyond ``rot_atol``, non-positive sizes; always: an obj_id that is
+        not a known whole number, a ``mug_handle`` other than 0 / 1, strings or bools where
+        numbers belong, a bad RLE or one larger than :data:`MAX_RLE_PIXELS`), or a file nested
+        too deeply to parse.
     """
+    if bad_poses not in ("refuse", "keep"):
+        raise ValueError(f"bad_poses must be 'refuse' or 'keep', got {bad_poses!r}")
     p = Path(path)
     data = load_json(p, "init pose file")
     if not isinstance(data, Mapping):
@@ -569,7 +670,8 @@ def read_init_json(
         if not isinstance(entries, list):
             raise ValueError(f"{p}: {fid!r} must map to a list of objects, got {type(entries).__name__}")
         out[fid] = [
-            _init_entry(e, f"{p}: {fid!r} entry {i}", cats, rot_atol, i) for i, e in enumerate(entries)
+            _init_entry(e, f"{p}: {fid!r} entry {i}", cats, rot_atol, i, bad_poses == "keep")
+            for i, e in enumerate(entries)
         ]
     return out
 
@@ -621,7 +723,8 @@ def read_raw_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     one pickle holding a dict or a list of dicts.
 
     Each dict is validated with :func:`catre.data.formats.results.result_from_dict` (shapes, NaN,
-    rotations, sizes) but returned unchanged, so no float round trip alters a threshold decision.
+    rotations, sizes; ``bad_poses="flagged"``) but returned unchanged, so no float round trip
+    alters a threshold decision.
     """
 
     p = Path(path)
@@ -639,7 +742,9 @@ def read_raw_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
         d = load_pickle(f)
         items = d if isinstance(d, list) else [d]
         for item in items:
-            result_from_dict(item, f)  # raises ValueError naming the file
+            # raises ValueError naming the file; a pose that is no pose passes only where the file
+            # reports it as an unusable init kept as given (the evaluation counts it as unmatched)
+            result_from_dict(item, f, bad_poses="flagged")
             frame = item.get("image_path")
             if isinstance(frame, str):  # one frame scored twice would count its objects twice
                 if frame in seen:

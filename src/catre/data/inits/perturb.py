@@ -35,12 +35,14 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
+from ...checks import check_count
 from ...geometry.boxes import mask_box
 from ..dataset import InitNoise
 from ..formats import nocs
 from ..formats.bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from ..formats.bop_results import BopEstimate, write_bop_results
 from ..formats.results import ImageResult, encode_rle, write_init_json, write_results_pkl
+from ..io import check_output_path
 from ..sim.masks import MaskNoise, corrupt_mask
 from ..types import Frame, ObjectAnnotation
 from .sources import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, results_name
@@ -508,7 +510,8 @@ def perturb_dataset(
     if fmt not in ("results", "json"):
         raise ValueError(f"fmt must be 'results' or 'json', got {fmt!r}")
     prof = profile_by_name(profile, multiplier)
-    out_p = Path(out)
+    check_count(seed, "seed", 0)
+    out_p = check_output_path(out, {"--data": data, "--split": split_file})
     stale = sorted(out_p.glob("results_*.pkl")) if fmt == "results" and out_p.is_dir() else []
     if fmt == "results" and out_p.exists() and not out_p.is_dir():
         raise ValueError(f"out {out_p} is a file; --format results writes a directory")
@@ -575,6 +578,8 @@ def perturb_bop(
     if profile not in BOP_PROFILES:
         raise ValueError(f"unknown BOP profile {profile!r}; known: {', '.join(sorted(BOP_PROFILES))}")
     m = _check_multiplier(multiplier)
+    check_count(seed, "seed", 0)
+    check_output_path(out, {"--data": data, "--models": models})
     if Path(out).exists() and not overwrite:
         raise ValueError(
             f"out {out} already exists; pass overwrite=True (catre perturb --overwrite) to replace it"

@@ -25,6 +25,11 @@ The mask rule (:func:`assign_gt`, :func:`init_masks`), first that applies:
 
 Otherwise the init has no mask and is reported, not refined. With ``exclusive`` (tracking) a gt
 instance is given to at most one init (named ones first, then nearest first).
+
+An init whose pose is no pose (NaN, a reflection, a non-orthonormal rotation, a non-positive size)
+refuses the whole file by default; ``read_inits(..., bad_poses="keep")`` (``catre refine``) keeps
+it with its values as given and the reader's reason in :attr:`InitObject.error`: it is reported
+and never refined, and the rest of its frame is.
 """
 
 from __future__ import annotations
@@ -41,8 +46,8 @@ import numpy as np
 from ...checks import check_id
 from ...geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in geometry; kept public here
 from ..formats.bop import model_to_box_translation
-from ..formats.bop_results import group_by_image, read_bop_results
-from ..formats.results import decode_rle, read_init_json, read_results_dir
+from ..formats.bop_results import check_millimetres, group_by_image, read_bop_results
+from ..formats.results import POSE_ERROR_KEY, decode_rle, read_init_json, read_results_dir
 from ..io import load_pickle
 from ..types import Frame, ObjectAnnotation
 
@@ -96,6 +101,8 @@ class InitObject:
         index: position in its source's list (results: the prediction index; BOP: the CSV row),
             so a result can be written back in place.
         handle_visible: the mug-handle flag of the estimate.
+        error: why the init is no pose, naming its file and entry ("" when it is one); such an
+            init is reported and kept as given, never refined.
     """
 
     category: str
@@ -110,6 +117,7 @@ class InitObject:
     source: str = ""
     index: int = 0
     handle_visible: bool = True
+    error: str = ""
 
     def __post_init__(self) -> None:
         self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
@@ -187,6 +195,7 @@ def _from_annotation(o: ObjectAnnotation, source: str, index: int, gt_id: int | 
         source=source,
         index=index,
         handle_visible=o.handle_visible,
+        error=str(o.extra.get(POSE_ERROR_KEY, "")),
     )
 
 
@@ -216,20 +225,27 @@ def _result_masks(extra: Mapping[str, Any], n: int, where: str) -> list[np.ndarr
     return [None] * n
 
 
-def read_inits(path: str | os.PathLike[str]) -> list[InitFrame]:
+def read_inits(
+    path: str | os.PathLike[str], bad_poses: Literal["refuse", "keep"] = "refuse"
+) -> list[InitFrame]:
     """Read a results directory / pickle or an init JSON into one :class:`InitFrame` per frame.
+
+    ``bad_poses="keep"``: an init whose pose is no pose is kept as given, its reason in
+    :attr:`InitObject.error` (module doc); ``"refuse"``: it refuses the file.
 
     Raises:
         FileNotFoundError: ``path`` does not exist (or a directory holds no ``results_*.pkl``).
         ValueError: a malformed file (the message names it), a result that names no frame, or
             two entries for the same frame.
     """
+    if bad_poses not in ("refuse", "keep"):
+        raise ValueError(f"bad_poses must be 'refuse' or 'keep', got {bad_poses!r}")
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"init file not found: {p}")
     frames: list[InitFrame] = []
     if p.is_file() and p.suffix.lower() == ".json":
-        for fid, objs in read_init_json(p).items():
+        for fid, objs in read_init_json(p, bad_poses=bad_poses).items():
             inits = []
             for i, o in enumerate(objs):
                 where = f"{p}: {fid!r} entry {i}"
@@ -238,7 +254,7 @@ def read_inits(path: str | os.PathLike[str]) -> list[InitFrame]:
                 inits.append(_from_annotation(o, where, i, gid))
             frames.append(InitFrame(fid.strip("/"), inits, None, p, False))
     else:
-        results = read_results_dir(p)
+        results = read_results_dir(p, bad_poses=bad_poses)
         per_file: dict[Path | None, int] = {}
         for r in results:
             per_file[r.source] = per_file.get(r.source, 0) + 1
@@ -290,7 +306,7 @@ def missing_results(path: str | os.PathLike[str]) -> tuple[Path, int, list[str]]
     init = Path(str(info["init"])) if isinstance(info, Mapping) and "init" in info else None
     if init is None or not init.exists():
         return None
-    expected = {output_name(f) for f in read_inits(init)}
+    expected = {output_name(f) for f in read_inits(init, bad_poses="keep")}  # as catre refine read it
     missing = sorted(expected - {f.name for f in files})
     return (init, len(expected), missing) if missing else None
 
@@ -315,14 +331,7 @@ def read_bop_inits(
     unknown = sorted({e.obj_id for e in rows} - set(infos))
     if unknown:
         raise ValueError(f"{path}: obj_id(s) {unknown} are not in models_info.json")
-    # objects a median of under 10 mm in front of the camera are metres read as mm: no camera
-    # sees that close, and refining from there would report wrong poses as refined
-    z = float(np.median([e.t[2] for e in rows]))
-    if z < 10.0:
-        raise ValueError(
-            f"{path}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "
-            "CSVs hold t in mm (multiply by 1000)"
-        )
+    check_millimetres(rows, path)
     names = dict(names or {})
     frames = []
     for (scene_id, im_id), idx in group_by_image(rows).items():

@@ -47,6 +47,7 @@ from PIL import Image
 from scipy.spatial import ConvexHull
 from tqdm import tqdm
 
+from catre.checks import check_count
 from catre.geometry.symmetry import CATEGORIES, category_id
 
 from ..camera import REAL275, Intrinsics
@@ -548,15 +549,19 @@ def write_frame(frame: FrameData, scene_dir: str | os.PathLike[str], frame_index
         done.append((t, final))
         return t
 
-    Image.fromarray(frame.color, "RGB").save(tmp("_color.png"), format="PNG", compress_level=level)
-    # uint16 -> 16-bit grayscale PNG (Pillow mode "I;16")
-    Image.fromarray(frame.depth_mm).save(tmp("_depth.png"), format="PNG", compress_level=level)
-    Image.fromarray(frame.mask, "L").save(tmp("_mask.png"), format="PNG", compress_level=level)
-    Image.fromarray(frame.coord, "RGB").save(tmp("_coord.png"), format="PNG", compress_level=level)
-    tmp("_label.pkl").write_bytes(pickle.dumps(frame.label, protocol=4))
-    tmp("_meta.txt").write_text("".join(f"{i} {c} {name}\n" for i, c, name in frame.meta))
-    for t, final in done:  # the meta file last: it is what marks the frame as present
-        os.replace(t, final)
+    try:
+        Image.fromarray(frame.color, "RGB").save(tmp("_color.png"), format="PNG", compress_level=level)
+        # uint16 -> 16-bit grayscale PNG (Pillow mode "I;16")
+        Image.fromarray(frame.depth_mm).save(tmp("_depth.png"), format="PNG", compress_level=level)
+        Image.fromarray(frame.mask, "L").save(tmp("_mask.png"), format="PNG", compress_level=level)
+        Image.fromarray(frame.coord, "RGB").save(tmp("_coord.png"), format="PNG", compress_level=level)
+        tmp("_label.pkl").write_bytes(pickle.dumps(frame.label, protocol=4))
+        tmp("_meta.txt").write_text("".join(f"{i} {c} {name}\n" for i, c, name in frame.meta))
+        for t, final in done:  # the meta file last: it is what marks the frame as present
+            os.replace(t, final)
+    finally:  # interrupted (Ctrl-C, a full disk): no temporary file is left behind
+        for t, _ in done:
+            t.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- data sets
@@ -656,6 +661,7 @@ def generate_dataset(
     cfg = config or SynthConfig()
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
+    check_count(seed, "seed", 0)  # before anything is written
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out_dir)
