@@ -418,6 +418,24 @@ def _per_object(out: str = "out", frame: str = "results_scene_1_0000.pkl", n: in
     return check
 
 
+def _tracked_first(out: str = "o", frame: str = "results_scene_1_0000.pkl") -> Callable:
+    """A tracking run: the frame is written and the good entry's object tracked from it, the bad
+    entry named in ``tracking_metrics.json`` (tracking results have no ``refine_ok``)."""
+
+    def check(c: Ctx, r: Run) -> str | None:
+        p = c.p(out) / frame
+        if not p.is_file():
+            return f"exit 0 but {out}/{frame} was not written"
+        if not len(_load(p).get("track_inst_ids", [])):
+            return f"no object of {frame} tracked"
+        metrics = json.loads((c.p(out) / "tracking_metrics.json").read_text())
+        if not metrics.get("init_entries_no_pose"):
+            return "the bad entry is not reported in tracking_metrics.json"
+        return None
+
+    return check
+
+
 def _says(*words: str, where: str = "outerr") -> Callable[[Ctx, Run], str | None]:
     """Success is right only when the output names ``words`` ("a|b": either)."""
 
@@ -1294,7 +1312,7 @@ cli("one_reflection_track_init", "one_bad", f"{TRK} --init @seq_init.json",
     uses=("seq", "seq_init.json"),
     what="catre track --init JSON: frame 0's second entry a reflection (the first must still be tracked)",
     setup=_reflect_entry(1, "seq_init.json"),
-    check=_per_object("o"), per_object=True)
+    check=_tracked_first("o"), per_object=True)
 cli("one_reflection_bop_csv", "one_bad", f"{BOPR} --method icp", uses=BOP, setup=_csv_reflect_row,
     check=_csv_rows, per_object=True,
     what="BOP19 CSV: one row's R a reflection, via catre refine --format bop --method icp")

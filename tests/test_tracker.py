@@ -328,3 +328,20 @@ def test_track_init_malformed_file(sequence: Path, tmp_path: Path, capsys, name:
     assert str(bad) in capsys.readouterr().err
     with pytest.raises(SystemExit):  # --init and --jitter exclude each other
         main([*args, "--jitter", "none"])
+
+
+def test_one_reflection_in_the_init_json_is_reported_and_the_others_tracked(
+    sequence: Path, identity_ckpt: Path, tmp_path: Path, capsys
+) -> None:
+    f0 = read_frame(sequence, "scene_1/0000")
+    objs = list(f0.objects)
+    flipped = dataclasses.replace(objs[0], R=objs[0].R @ np.diag([1.0, 1.0, -1.0]))  # det -1
+    init = write_init_json(tmp_path / "init.json", {"scene_1/0000": [flipped, *objs[1:]]})
+    before = init.read_bytes()
+    text, m = _track_init(sequence, tmp_path / "track", init, identity_ckpt, capsys)
+    assert "init entries that are no pose (ignored, not tracked from): 1" in text
+    assert len(m["init_entries_no_pose"]) == 1 and "init.json" in m["init_entries_no_pose"][0]
+    assert "orthonormal" in m["init_entries_no_pose"][0]
+    raw = read_raw_results(tmp_path / "track" / "results_scene_1_0000.pkl")[0]
+    assert sorted(raw["track_inst_ids"].tolist()) == sorted(o.inst_id for o in objs[1:])
+    assert init.read_bytes() == before

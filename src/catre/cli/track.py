@@ -95,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             rep.init_not_in_data,
         ),
         (f"init entries that matched no labelled object (ignored): {len(rep.unmatched)}", rep.unmatched),
+        (f"init entries that are no pose (ignored, not tracked from): {len(rep.bad_inits)}", rep.bad_inits),
     ):
         if items:
             print(title)

@@ -105,7 +105,8 @@ class TrackRunReport:
         metrics: the :class:`~catre.eval.tracking.TrackingReport` (None when nothing was tracked).
         summary: what ``tracking_metrics.json`` holds.
         broken: ``{frame id: why}`` skipped frames; init_not_in_data: frames of ``init`` that
-        ``data`` lacks; unmatched: init entries given to no object; untracked: per scene the
+        ``data`` lacks; unmatched: init entries given to no object; bad_inits: init entries that
+        are no pose (a NaN, a reflection: the reader's reason), given to no object; untracked: per scene the
         objects never initialised; no_init_updates: object-frames that needed an init the file
         does not give; predicted: tracked updates whose init was moved by the camera's motion.
     """
@@ -122,6 +123,7 @@ class TrackRunReport:
     broken: dict[str, str] = field(default_factory=dict)
     init_not_in_data: list[str] = field(default_factory=list)
     unmatched: list[str] = field(default_factory=list)
+    bad_inits: list[str] = field(default_factory=list)
     untracked: dict[str, list[int]] = field(default_factory=dict)
     no_init_updates: int = 0
     predicted: int = 0
@@ -145,7 +147,7 @@ def _read_track_inits(
     ``data`` lacks, and raises when it lacks them all."""
     if init is None:
         return None
-    init_frames = read_inits(init)
+    init_frames = read_inits(init, bad_poses="keep")  # one bad entry: reported, not the whole file
     by_key = {frame_key(f.frame_id): f for f in init_frames}
     in_data = {frame_key(f) for fids in seqs.values() for f in fids}
     rep.init_not_in_data = [f.frame_id for f in init_frames if frame_key(f.frame_id) not in in_data]
@@ -199,6 +201,8 @@ class _TrackRun:
             # need an init, and reports the others of those as "no_init" (not tracked here)
             entry = self.by_key.get(frame_key(fid))
             objs = entry.objects if entry is not None else []
+            rep.bad_inits += [f"{fid}: {o.error}" for o in objs if o.error]
+            objs = [o for o in objs if not o.error]
             ids, _, notes = assign_gt(objs, frame.objects, exclusive=True, skip_own_masks=False)
             rep.unmatched += [f"{fid}: {n}" for n in notes]
             rep.unmatched += [
@@ -354,6 +358,7 @@ def _track_summary(
         "init": str(init) if init is not None else f"ground truth, jitter {jitter}",
         "init_frames_not_in_data": rep.init_not_in_data,
         "init_entries_unmatched": rep.unmatched,
+        "init_entries_no_pose": rep.bad_inits,
         "untracked_objects": rep.untracked,
         "no_init_updates": rep.no_init_updates,
         "refiner": refiner.settings(),
