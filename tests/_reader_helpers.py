@@ -13,6 +13,20 @@ from scipy.spatial.transform import Rotation
 from catre.data.camera import REAL275, Intrinsics
 
 
+def assert_copied_through(src: dict, got: dict) -> None:
+    """A results dict written back by ``catre refine --method none``: every key of ``src`` in its
+    order, array for array (dtype too); only the refinement's own keys added."""
+    added = ("refine_", "pred_RTs_iter", "pred_scales_iter")
+    assert list(src) == [k for k in got if not k.startswith(added)]
+    for k in src:
+        if isinstance(src[k], np.ndarray):
+            np.testing.assert_array_equal(src[k], got[k])
+            assert src[k].dtype == got[k].dtype
+        else:
+            assert src[k] == got[k]
+    assert got["refine_info"]["method"] == "none"
+
+
 def seeded_rotation(seed: int) -> np.ndarray:
     return Rotation.random(random_state=seed).as_matrix()
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _reader_helpers import assert_copied_through
 from _refine_helpers import identity_model
 from catre.baselines import IcpRefiner, NoRefiner, icp_refine, require_open3d
 from catre.cli.main import main
@@ -105,15 +106,7 @@ def test_method_none_reproduces_the_init(data: Path, tmp_path: Path) -> None:
         p.name for p in out.iterdir()
     )
     for da, db in zip(a, b, strict=True):
-        added = ("refine_", "pred_RTs_iter", "pred_scales_iter")
-        assert list(da) == [k for k in db if not k.startswith(added)]
-        for k in da:
-            if isinstance(da[k], np.ndarray):
-                np.testing.assert_array_equal(da[k], db[k])
-                assert da[k].dtype == db[k].dtype
-            else:
-                assert da[k] == db[k]
-        assert db["refine_info"]["method"] == "none"
+        assert_copied_through(da, db)
 
     js = tmp_path / "init.json"
     perturb_dataset(data, "spd", js, seed=0, fmt="json", progress=False)

@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 import catre
+from _reader_helpers import assert_copied_through
 from _refine_helpers import identity_model
 from catre.cli.main import main
 from catre.data.formats.nocs import list_frames, load_pickle, read_frame
@@ -456,17 +457,9 @@ def test_refine_method_none_reproduces_the_init(
     assert "copied the inits of 2 frames" in capsys.readouterr().out
     src, got = _raw(init_dir), _raw(out)
     assert sorted(got) == sorted(src)
-    added = ("refine_", "pred_RTs_iter", "pred_scales_iter")
     for name, d in got.items():
-        a = src[name]
-        assert list(a) == [k for k in d if not k.startswith(added)]
-        for k in a:
-            if isinstance(a[k], np.ndarray):
-                np.testing.assert_array_equal(a[k], d[k])
-                assert a[k].dtype == d[k].dtype
-            else:
-                assert a[k] == d[k]
-        assert d["refine_info"]["method"] == "none" and d["refine_ok"].all()
+        assert_copied_through(src[name], d)
+        assert d["refine_ok"].all()
     out_js = tmp_path / "none_js"
     assert main(["refine", "--method", "none", "--data", str(data), "--init", str(js), "--out", str(out_js),
                  "--no-progress"]) == 0  # fmt: skip

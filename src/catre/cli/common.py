@@ -166,32 +166,35 @@ def add_refine_args(p: argparse.ArgumentParser, default: str, gate_init: bool = 
         "its centre and size each by less than FRAC of its box diagonal",
     )
     ex.add_argument("--no-early-exit", action="store_true", help="every object runs every iteration")
-    icp = g.add_mutually_exclusive_group()
-    icp.add_argument(
-        "--icp-finish",
-        type=float,
-        metavar="FRAC",
-        help="instance level: finish with rigid ICP of each object's model (Open3D), correspondences "
-        "within FRAC of its box diagonal; kept only where it fits at least as well (default: the "
-        "preset's, 0.1; off in paper)",
+    _fraction_or_off(
+        g,
+        "icp-finish",
+        "instance level: finish with rigid ICP of each object's model (Open3D), correspondences within "
+        "FRAC of its box diagonal; kept only where it fits at least as well (default: the preset's, 0.1; "
+        "off in paper)",
+        "instance level: no ICP finish",
     )
-    icp.add_argument("--no-icp-finish", action="store_true", help="instance level: no ICP finish")
-    trim = g.add_mutually_exclusive_group()
-    trim.add_argument(
-        "--base-trim",
-        type=float,
-        metavar="FRAC",
-        help="category level: before every iteration, replace the observed points at the object's base "
-        "that lie off its prior's footprint by more than FRAC of its box diagonal (table points of a "
-        "leaking mask; default: the preset's)",
+    _fraction_or_off(
+        g,
+        "base-trim",
+        "category level: before every iteration, replace the observed points at the object's base that "
+        "lie off its prior's footprint by more than FRAC of its box diagonal (table points of a leaking "
+        "mask; default: the preset's)",
+        "category level: no base trim",
     )
-    trim.add_argument("--no-base-trim", action="store_true", help="category level: no base trim")
     g.add_argument(
         "--precision",
         choices=("fp32", "bf16", "auto"),
         default=None,
         help="fp32, bf16 (a bf16 network copy) or auto (bf16 where the CPU / GPU computes it natively)",
     )
+
+
+def _fraction_or_off(g: argparse._ArgumentGroup, name: str, on: str, off: str) -> None:
+    """``--NAME FRAC`` or ``--no-NAME`` (exclusive): a fraction option of RefineOptions, or off."""
+    ex = g.add_mutually_exclusive_group()
+    ex.add_argument(f"--{name}", type=float, metavar="FRAC", help=on)
+    ex.add_argument(f"--no-{name}", action="store_true", help=off)
 
 
 def _rot_iters(given: list[str] | None) -> dict[str, int] | None:
