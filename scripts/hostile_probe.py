@@ -1158,8 +1158,9 @@ cli("ctrl_c_refine_real_signal", "traceback", f"{REFM} --random-weights", "inter
 cli("ctrl_c_synth", "traceback", "synth --out @s --scenes 30 --no-progress", "interrupted", interrupt=3.0,
     keep_new=True, check=_never("finished before the interrupt"),
     what="a real SIGINT 3 s into catre synth of 30 scenes")
-cli("ctrl_c_track", "traceback", f"{TRK} --random-weights", "interrupted", interrupt=1.5, keep_new=True,
-    uses=SEQ, check=_never("finished before the interrupt"), what="a real SIGINT 1.5 s into catre track")
+cli("ctrl_c_track", "traceback", "track --data @seq_long --out @o --no-progress --random-weights",
+    "interrupted", interrupt=1.5, keep_new=True, uses=("seq_long",),
+    check=_never("finished before the interrupt"), what="a real SIGINT 1.5 s into catre track of 40 frames")
 cli("bop_models_info_diameter_text", "traceback", f"{BOPR} {_INST}", "diameter", uses=BOP,
     needs=("config:catre_instance_256",),
     what="BOP models_info.json: diameter 'big', via catre refine --format bop",
@@ -1631,6 +1632,19 @@ def _fixture_commands(F: Path) -> list[list[str]]:
         ["synth", "--out", f"{f}/multi", "--scenes", "3", "--frames", "2", "--seed", "7", *two],
         ["perturb", "--data", f"{f}/multi", "--profile", "spd", "--out", f"{f}/multi_inits", "--no-progress"],
         ["synth", "--out", f"{f}/seq", "--sequence", "--scenes", "1", "--frames", "4", "--seed", "5", *two],
+        [
+            "synth",
+            "--out",
+            f"{f}/seq_long",
+            "--sequence",
+            "--scenes",
+            "1",
+            "--frames",
+            "40",
+            "--seed",
+            "5",
+            *two,
+        ],
         ["perturb", "--data", f"{f}/seq", "--profile", "spd", "--out", f"{f}/seq_inits", "--no-progress"],
         [
             "perturb",

@@ -5,7 +5,8 @@
 directory of ``results_*.pkl`` files or one pickle holding a dict or a list of dicts. Prints the
 paper-style table; ``--json`` writes the summary in percent (with ``--compare``:
 ``{label: summary}``). A row that ``catre refine`` kept as an unusable init (``bad_init``, no pose)
-counts as a detection that matches nothing, and a note says how many.
+counts as a detection that matches nothing, and a note says how many. ``--compare`` refuses two
+sets that cover other frames, or that hold other ground truth for a frame id (another data set).
 
 ``catre eval bop RESULTS.csv --data SPLIT_DIR --models MODELS_DIR ...``: the BOP19 protocol
 (AR of VSD, MSSD, MSPD) on a BOP results CSV; see :mod:`catre.cli.eval_bop`.
@@ -17,6 +18,9 @@ output (or any per-frame results): each prediction is paired with its gt object 
 translation (:func:`catre.eval.tracking.pair_tracking_results`). Prints ``overall`` (mean over
 the categories) and ``all frames`` (pooled), ``--per-class`` one row per category; ``--json``
 writes the same summary as ``catre track``'s ``tracking_metrics.json`` plus a ``pairing`` count.
+A ``catre track`` folder whose ``tracking_metrics.json`` records frames that are gone now (a deleted
+file, a killed re-run over it) is refused, naming them (:func:`catre.eval.tracking.check_track_run`);
+one without it (an unfinished run) is scored with a warning that names the gaps in its numbering.
 """
 
 from __future__ import annotations
@@ -167,7 +171,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_same_frames(paths: list[str], sets: list[list[dict[str, Any]]]) -> None:
-    """Two results sets compare only on the same frames (their ``image_path`` entries)."""
+    """Two results sets compare only on the same frames (their ``image_path`` entries) with the
+    same ground truth in each (:func:`catre.eval.nocs.ground_truth_difference`)."""
+    from catre.eval.nocs import ground_truth_difference
+
     keys = [{str(d.get("image_path")) for d in s} for s in sets]
     if any("None" in k for k in keys):
         return  # a file without image paths: nothing to match on
@@ -178,21 +185,48 @@ def _check_same_frames(paths: list[str], sets: list[list[dict[str, Any]]]) -> No
             f"e.g. {a_only[:2]}; {len(b_only)} only in the second, e.g. {b_only[:2]}): their scores would "
             "not compare"
         )
+    # the same frame ids are not the same frames when the gt differs (e.g. another data set)
+    by_frame = {str(d.get("image_path")): d for d in sets[1]}
+    differ = []
+    for d in sets[0]:
+        frame = str(d.get("image_path"))
+        why = ground_truth_difference(d, by_frame[frame])
+        if why is not None:
+            differ.append((frame, why))
+    if differ:
+        frame, why = differ[0]
+        raise ValueError(
+            f"--compare: {_frame_file(paths[0], frame)} and {_frame_file(paths[1], frame)} hold different "
+            f"ground truth for frame {frame!r} ({why}; {len(differ)} of the {len(sets[0])} shared frames "
+            "differ): results of another data set? their scores would not compare"
+        )
+
+
+def _frame_file(path: str, frame: str) -> str:
+    """The file of ``path`` that holds ``frame`` where its name says so, else ``path`` itself."""
+    from catre.data.inits.sources import results_name
+
+    p = Path(path)
+    if p.is_dir():
+        parts = frame.replace("\\", "/").strip("/").split("/")
+        for name in (results_name(frame), results_name("/".join(parts[-2:]))):  # "scene_1/0000"
+            if (p / name).is_file():
+                return str(p / name)
+    return str(p)
 
 
 def run_tracking(args: argparse.Namespace) -> int:
     """``catre eval tracking``: pair, evaluate, print the table, write JSON / markdown."""
     from catre.data.formats.results import read_raw_results as load_raw_results
     from catre.data.io import atomic_write_text
-    from catre.eval.tracking import pair_tracking_results, tracking_table
+    from catre.eval.tracking import check_track_run, pair_tracking_results, tracking_table
 
     _check_outputs(args, {"RESULTS": args.results})
-    res = Path(args.results)
-    if res.is_dir() and any(res.glob("results_*.pkl")) and not (res / "tracking_metrics.json").is_file():
-        print(f"warning: {res} has no tracking_metrics.json: the catre track run that wrote it did not "
-              "finish (killed or failed?); the scores below cover the frames present",
-              file=sys.stderr)  # fmt: skip
-    pairs = pair_tracking_results(load_raw_results(args.results))
+    raw = load_raw_results(args.results)
+    # frames the run recorded but that are gone now refuse; an unfinished run is scored with a warning
+    for msg in check_track_run(args.results, raw):
+        print(f"warning: {msg}", file=sys.stderr)
+    pairs = pair_tracking_results(raw)
     if not len(pairs):
         raise ValueError(f"{args.results}: no prediction could be paired with a gt object")
     rep = pairs.evaluate()

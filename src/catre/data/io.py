@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
 import os
 import pickle
 import pickletools
 import re
 import secrets
+import socket
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+_log = logging.getLogger(__name__)
 
 #: The only globals a data pickle may name: numpy arrays, dtypes and scalars, and plain
 #: containers. Results, labels and shape files hold nothing else; anything more (a ``__reduce__``
@@ -672,3 +677,154 @@ def check_output_path(
             "inputs; choose another output path"
         )
     return Path(out)
+
+
+#: The lock file :func:`claim_output` keeps in an output folder while a run writes there.
+LOCK_NAME = ".catre.lock"
+
+
+def _pid_alive(pid: int) -> bool | None:
+    """True / False: process ``pid`` of this machine runs / does not; None: cannot tell."""
+    if os.name == "nt":  # os.kill there terminates the process: never used to probe one
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    except (OSError, OverflowError):
+        return None
+    return True
+
+
+def _read_lock(lock: Path) -> dict[str, Any] | None:
+    """The holder a lock file records (``pid``, ``host``, ``token``); None when it records none
+    (its holder is still writing it, or it is not one of ours)."""
+    try:
+        d = json.loads(lock.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(d, dict) and isinstance(d.get("pid"), int) and not isinstance(d.get("pid"), bool)
+    return d if ok else None
+
+
+def _take_stale(lock: Path, holder: dict[str, Any]) -> bool:
+    """Move the stale lock of ``holder`` aside (one rename: of runs that found it stale at once,
+    one wins) -> whether this run removed it. A lock another run took in between is put back."""
+    aside = lock.with_name(f"{lock.name}.{os.getpid()}.{secrets.token_hex(6)}.stale")
+    try:
+        os.rename(lock, aside)
+    except FileNotFoundError:
+        return False  # another run moved it first
+    try:
+        if _read_lock(aside) != holder:  # a fresh lock taken since we read the stale one: its own
+            try:
+                os.link(aside, lock)
+            except OSError:
+                pass  # a third run holds the folder now
+            return False
+        return True
+    finally:
+        aside.unlink(missing_ok=True)
+
+
+def _lock_once(lock: Path, base: Path, me: dict[str, Any], out_p: Path, what: str) -> bool:
+    """One try at the lock -> whether it is held now (False: try again, the lock changed under
+    us). Raises the refusal of :func:`claim_output`."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, flags, 0o644)
+    except FileNotFoundError:
+        return False  # the folder was removed between mkdir and open
+    except FileExistsError:
+        if base.exists() and not base.is_dir():
+            raise ValueError(f"{what} {base} is a file; a directory is needed") from None
+        holder = _read_lock(lock)
+        # a PID means something on its own machine only: another host's lock is never taken over
+        alive = _pid_alive(holder["pid"]) if holder is not None and holder.get("host") == me["host"] else None
+        if alive is False and holder is not None:
+            if _take_stale(lock, holder):
+                _log.warning("note: %s %s: took over the lock %s of PID %s, which is no longer running",
+                             what, out_p, lock, holder["pid"])  # fmt: skip
+            return False  # taken over (by us or by another run): try again, against what is there now
+        if holder is None and not lock.exists():
+            return False  # released while we looked
+        who = "" if holder is None else f" (PID {holder['pid']} on {holder.get('host') or '?'})"
+        hint = "" if alive else f"; if no such run is still writing, delete {lock}"
+        raise ValueError(
+            f"{what} {out_p} is in use by another catre run{who}: lock file {lock} exists; wait for that "
+            f"run to finish or choose another {what}{hint}"
+        ) from None
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(json.dumps(me) + "\n")
+    except BaseException:  # an interrupted claim leaves no lock that records no one
+        lock.unlink(missing_ok=True)
+        raise
+    return True
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove the folders (deepest first) a run created and left empty."""
+    for d in folders:
+        try:
+            d.rmdir()  # fails unless empty: never removes what another run put there
+        except OSError:
+            return
+
+
+@contextmanager
+def claim_output(out: str | os.PathLike[str], *, folder: bool = True, what: str = "--out") -> Iterator[Path]:
+    """Hold an output for one run: a lock file made with ``O_CREAT | O_EXCL`` (one atomic step, so
+    of two runs started at once exactly one gets it) that records this process's PID.
+
+    Take it before checking or writing anything in the output; a second run into the same output
+    is refused while it is held, instead of both passing their checks and mixing their files. A
+    lock whose process is gone (same machine, PID not running) is taken over, with a logged note.
+    The lock is removed when the block ends, by an error or ``KeyboardInterrupt`` too; folders
+    this call created are removed as well if the run left them empty (a refused run leaves none).
+
+    Args:
+        out: the output folder (``folder=True``: created, the lock :data:`LOCK_NAME` lies in it),
+            or an output file (``folder=False``: the lock ``.{name}.catre.lock`` lies next to it,
+            its parent folder created).
+        folder: whether ``out`` is a folder or a file.
+        what: the output's name in messages (an argument, e.g. ``"--out"``).
+
+    Yields:
+        ``Path(out)``.
+
+    Raises:
+        ValueError: naming ``out`` and the lock file: another run holds it (its PID given), a lock
+            whose holder cannot be told (another machine, an unreadable lock, Windows), or the
+            lock cannot be made (a read-only folder, a file where a folder is needed).
+    """
+    out_p = Path(out)
+    base = out_p if folder else out_p.parent
+    lock = base / LOCK_NAME if folder else base / f".{out_p.name[:180]}.catre.lock"
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "token": secrets.token_hex(8)}
+    created = []  # deepest first
+    for d in (base, *base.parents):
+        if d.exists():
+            break
+        created.append(d)
+    try:
+        for _ in range(16):  # a stale lock taken over, a lock released while read: try again
+            if _lock_once(lock, base, me, out_p, what):
+                break
+        else:
+            raise ValueError(f"{what} {out_p}: cannot take the lock {lock}: it keeps changing")
+    except OSError as exc:
+        _remove_empty(created)
+        raise ValueError(f"{what} {out_p}: cannot make the lock file {lock}: {exc.strerror or exc}") from exc
+    except BaseException:
+        _remove_empty(created)
+        raise
+    try:
+        yield out_p
+    finally:  # any end, KeyboardInterrupt included; never another run's lock
+        if _read_lock(lock) == me:
+            lock.unlink(missing_ok=True)
+        _remove_empty(created)

@@ -71,6 +71,7 @@ __all__ = [
     "SUMMARY_KEYS",
     "NocsReport",
     "evaluate_nocs",
+    "ground_truth_difference",
     "iou_3d_nocs",
     "iou_matrix",
     "match_iou",
@@ -632,3 +633,48 @@ def evaluate_nocs(
         variant=variant,
         n_unposed=n_unposed,
     )
+
+
+# ----------------------------------------------------------------------------- two results sets
+_EVAL_GT_KEYS = tuple(k for k in _TAILS if k.startswith("gt_"))
+
+
+def _gt_values(d: Mapping[str, Any], key: str) -> np.ndarray:
+    if key == "gt_handle_visibility" and key not in d:  # absent: all visible, as evaluate_nocs reads it
+        return np.ones(len(np.asarray(d.get("gt_class_ids", ())).reshape(-1)), dtype=np.int32)
+    return np.asarray(d[key])
+
+
+def ground_truth_difference(
+    a: Mapping[str, Any], b: Mapping[str, Any], atol: float = 1e-6, rtol: float = 1e-6
+) -> str | None:
+    """Why two results dicts of one frame do not hold the same ground truth, or None when they do.
+
+    Compared: the ``gt_*`` keys the protocol scores (``gt_class_ids (G,)``, ``gt_RTs (G, 4, 4)``,
+    ``gt_scales (G, 3)``, ``gt_handle_visibility (G,)``; an absent one counts as all visible, as
+    :func:`evaluate_nocs` reads it), in the dicts' own gt order; keys the score does not read
+    (``gt_bboxes``, ...) may differ between writers of one data set. Numbers must agree within
+    ``atol + rtol * |b|`` (so the same values stored as float32 and float64 agree).
+
+    Returns:
+        ``"key[index]: a's value vs b's value ..."`` for the first key that differs, or None.
+    """
+    for key in _EVAL_GT_KEYS:
+        if key != "gt_handle_visibility" and (key not in a or key not in b):
+            continue  # a missing protocol key is _image_arrays' error, not a difference
+        va, vb = _gt_values(a, key), _gt_values(b, key)
+        if va.size == 0 and vb.size == 0:
+            continue  # no gt object on either side, whatever the empty array's shape
+        if va.shape != vb.shape:
+            return f"{key}: shape {va.shape} vs {vb.shape}"
+        if va.dtype.kind in "biuf" and vb.dtype.kind in "biuf":
+            da, db = va.astype(np.float64), vb.astype(np.float64)
+            close = np.isclose(da, db, rtol=rtol, atol=atol)
+            if not np.all(close):
+                i = np.unravel_index(int(np.argmin(close)), close.shape)
+                at = f"[{', '.join(str(int(j)) for j in i)}]" if i else ""
+                n_bad = f"{int(np.sum(~close))} of {close.size} values differ"
+                return f"{key}{at}: {va[i].item()!r} vs {vb[i].item()!r} ({n_bad})"
+        elif va.tolist() != vb.tolist():
+            return f"{key}: {va.tolist()!r:.80} vs {vb.tolist()!r:.80}"
+    return None

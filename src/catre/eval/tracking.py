@@ -12,12 +12,18 @@ object by ``track_inst_ids`` -> ``gt_inst_ids`` (the labelled instance ids, whic
 writes) when the file has both, otherwise by class and nearest gt translation (greedy one-to-one,
 closest pairs first). ``catre track`` and ``catre eval tracking`` both use it, so their numbers
 agree exactly. :func:`tracking_table` prints the per-category / overall table.
+
+:func:`check_track_run` checks a ``catre track`` output folder before it is scored: its frames
+must be the ones its ``tracking_metrics.json`` says the run wrote.
 """
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -30,9 +36,11 @@ from ..geometry.symmetry import CATEGORIES, category_name, is_symmetric, y_symme
 from .pose import rotation_error_deg, translation_error_cm
 
 __all__ = [
+    "TRACK_METRICS",
     "TrackingPairs",
     "TrackingReport",
     "box_iou_frames",
+    "check_track_run",
     "evaluate_tracking",
     "pair_tracking_results",
     "tracking_table",
@@ -309,6 +317,85 @@ def pair_tracking_results(results: Iterable[Mapping[str, Any] | Any]) -> Trackin
         frame_ids=rows["f"], track_ids=np.array(rows["id"], dtype=np.int64), status=rows["st"],
         paired_by=rows["by"], n_frames=len(parsed), unpaired_pred=unpaired, untracked_gt=untracked,
     )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- run folders
+#: What ``catre track`` writes last, once every frame's results file is written.
+TRACK_METRICS = "tracking_metrics.json"
+_SHOWN = 6  # frame ids a message lists
+
+
+def _listed(ids: Sequence[str]) -> str:
+    more = f", ... ({len(ids)} in all)" if len(ids) > _SHOWN else ""
+    return ", ".join(ids[:_SHOWN]) + more
+
+
+def _recorded_frames(path: Path) -> tuple[list[str] | None, int | None]:
+    """``(frame_ids, frames)`` of a ``tracking_metrics.json`` (either None where it records none),
+    validated: ValueError naming the file."""
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable catre track metrics file ({exc})") from None
+    if not isinstance(m, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(m).__name__}")
+    ids, frames = m.get("frame_ids"), m.get("frames")
+    if ids is not None and not (isinstance(ids, list) and all(isinstance(f, str) for f in ids)):
+        raise ValueError(f"{path}: 'frame_ids' must be a list of frame ids, got {ids!r:.80}")
+    if frames is not None and (isinstance(frames, bool) or not isinstance(frames, int) or frames < 0):
+        raise ValueError(f"{path}: 'frames' must be a whole number >= 0, got {frames!r}")
+    return ids, frames
+
+
+def check_track_run(path: str | os.PathLike[str], results: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Check a ``catre track`` output folder against what its run recorded before it is scored.
+
+    ``tracking_metrics.json`` (written last) lists the frames the run wrote (``frame_ids``; files
+    of older versions only count them, ``frames``). A deleted results file, or a killed re-run
+    over the folder, would otherwise be scored as if it were the run.
+
+    Args:
+        path: what ``catre eval tracking`` was given; only a directory of ``results_*.pkl``
+            files is checked (one pickle: nothing to check).
+        results: the per-frame dicts read from it (:func:`~catre.data.formats.results.read_raw_results`).
+
+    Returns:
+        Warnings: the folder has no :data:`TRACK_METRICS` (the run did not finish, or the folder
+        is no ``catre track`` output), so the frames present are scored as they are.
+
+    Raises:
+        ValueError: the frames present are not the frames the run recorded (the missing or extra
+            ones named), or the metrics file is unreadable.
+    """
+    p = Path(path)
+    if not p.is_dir() or not any(p.glob("results_*.pkl")):
+        return []
+    metrics = p / TRACK_METRICS
+    if not metrics.is_file():
+        return [f"{p} has no {TRACK_METRICS}: the catre track run that wrote it did not finish "
+                "(killed or failed?); the scores below cover the frames present"]  # fmt: skip
+    ids, frames = _recorded_frames(metrics)
+    advice = ("(files deleted or added after the run, or a killed re-run over its folder?); the scores "
+              "would not be the run's: rerun catre track, or evaluate a complete copy")  # fmt: skip
+    present = [str(d.get("image_path")) for d in results]
+    if ids is not None:
+        have, want = set(present), set(ids)
+        missing = [f for f in ids if f not in have]
+        extra = sorted((f for f in have if f not in want), key=natural_key)
+        if missing or extra:
+            why = "; ".join(
+                [f"missing: {_listed(missing)}"] * bool(missing)
+                + [f"not the run's: {_listed(extra)}"] * bool(extra)
+            )
+            raise ValueError(
+                f"{p}: the folder's frames are not the {len(ids)} that {metrics} records ({why}) {advice}"
+            )
+    elif frames is not None and frames != len(present):
+        raise ValueError(
+            f"{p}: {metrics} records {frames} frames written by the catre track run, but the folder holds "
+            f"the results of {len(present)} {advice}"
+        )
+    return []
 
 
 # ----------------------------------------------------------------------------- table

@@ -9,6 +9,11 @@ rows, all objects are refined in one batch:
   rule of :mod:`catre.data.inits.sources` (a row has no 2D box, so: the instance with the nearest box
   centre; several rows may pick the same instance). A row without such a mask is not refined
   and is reported;
+- a row whose pose is no pose (``R`` or ``t`` NaN/inf, ``R`` a reflection or not orthonormal) is
+  kept as given, never refined, and reported with its file, line and reason (``refine_info``:
+  ``ok`` False, ``reason`` ``bad_init``); a BOP19 CSV has no form for it, so its row is left out
+  of ``results.csv`` (BOP19 scores a missing estimate as a miss). Every other row is refined
+  exactly as without it;
 - the init moves from the model origin to the box centre with the model's box from
   ``models_info`` as its size (:func:`catre.data.inits.sources.read_bop_inits`), and the refined pose
   moves back (the refined size is not part of a BOP pose; it is kept in ``refine_info.json``);
@@ -69,7 +74,7 @@ from ..data.formats.bop_results import (
     write_bop_results,
 )
 from ..data.inits.sources import InitFrame, prepare_output_dir, read_bop_inits
-from ..data.io import atomic_write_text, check_output_path
+from ..data.io import atomic_write_text, check_output_path, claim_output
 from ..data.observation import FailReason
 from ..data.types import ReadReport
 from ..eval.bop import symmetry_transforms
@@ -287,7 +292,9 @@ def _bop_info(
         "seed": refiner.seed,
         "note": "results.csv holds the refined poses (model origin, mm); rows with ok False were not "
         "refined and keep the init pose; time = observation + refinement seconds of the image; rows "
-        "of broken images are not written",
+        "of broken images are not written, nor rows whose init is no pose (reason bad_init: a NaN, a "
+        "reflection, a rotation that is not orthonormal; its error names the file and line), which "
+        "a BOP19 CSV cannot hold",
         "counts": {
             "images": n_images,
             "images_refined": rep.done,
@@ -339,24 +346,26 @@ def refine_bop(
     check_output_path(out, {"--init": init, "--data": data, "--models": models})
     infos = load_models_info(models_dir / "models_info.json")
     names = parse_categories(categories, list(infos))
-    frames, rows_in = read_bop_inits(init, infos, names)
+    frames, rows_in = read_bop_inits(init, infos, names, bad_poses="keep")  # one bad row: reported
     priors = _bop_priors(refiner, prior, models_dir, infos, {e.obj_id for e in rows_in}, names)
-    out_dir = prepare_output_dir(out, overwrite, "results.csv")
-    rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
-                       device=refiner.settings()["device"],
-                       precision=refiner.settings()["precision"])  # fmt: skip
-    run = _BopRun(refiner, split, out_dir, infos, names, priors, rows_in, masks, iters, rep, vis,
-                  objects=[{} for _ in rows_in])  # fmt: skip
-    rep.wall = run_frames(frames, lambda f: f.frame_id, run.read, run.use, rep.broken,
-                          desc=f"catre refine ({refiner.name})", unit="image", progress=progress)  # fmt: skip
-    rep.n_without_init = frames_without_init(lambda: len(list_bop_frames(split)), len(frames))
-    if rep.done == 0:  # every image skipped (reported in rep.broken): no results.csv to mislead
+    with claim_output(out):  # a second run into out at the same time is refused, not mixed in
+        out_dir = prepare_output_dir(out, overwrite, "results.csv")
+        rep = RefineReport(refiner.name, "image", out_dir / "results.csv", split, iters=iters,
+                           device=refiner.settings()["device"],
+                           precision=refiner.settings()["precision"])  # fmt: skip
+        run = _BopRun(refiner, split, out_dir, infos, names, priors, rows_in, masks, iters, rep, vis,
+                      objects=[{} for _ in rows_in])  # fmt: skip
+        rep.wall = run_frames(frames, lambda f: f.frame_id, run.read, run.use, rep.broken,
+                              desc=f"catre refine ({refiner.name})", unit="image",
+                              progress=progress)  # fmt: skip
+        rep.n_without_init = frames_without_init(lambda: len(list_bop_frames(split)), len(frames))
+        if rep.done == 0:  # every image skipped (reported in rep.broken): no results.csv to mislead
+            return rep
+        write_bop_results(out_dir / "results.csv", [run.rows[i] for i in sorted(run.rows)])
+        info = _bop_info(run, init, models_dir, prior, len(frames))
+        atomic_write_text(out_dir / "refine_info.json", json.dumps(info, indent=2) + "\n")
+        rep.n_failed = info["counts"]["objects_not_refined"]
         return rep
-    write_bop_results(out_dir / "results.csv", [run.rows[i] for i in sorted(run.rows)])
-    info = _bop_info(run, init, models_dir, prior, len(frames))
-    atomic_write_text(out_dir / "refine_info.json", json.dumps(info, indent=2) + "\n")
-    rep.n_failed = info["counts"]["objects_not_refined"]
-    return rep
 
 
 # ----------------------------------------------------------------------------- evaluation

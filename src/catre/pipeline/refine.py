@@ -63,7 +63,7 @@ from ..data.inits.sources import (
     prepare_output_dir,
     read_inits,
 )
-from ..data.io import check_output_path, load_pickle
+from ..data.io import check_output_path, claim_output, load_pickle
 from ..data.observation import FailReason
 from ..data.types import Frame, ObjectAnnotation
 from ..geometry.boxes import mask_box
@@ -609,28 +609,30 @@ def refine_dataset(
     iters = refiner.resolve_iters(iters)
     check_output_path(out, {"--init": init, "--data": data})
     frames, names = _read_dataset_inits(root, init, refiner)
-    out_dir = prepare_output_dir(out, overwrite, resume=resume)
-    settings = refiner.settings()
-    rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
-                       device=settings["device"], precision=settings["precision"])  # fmt: skip
-    info = {
-        **settings,
-        "iters": iters,
-        "init": str(Path(init).resolve()),  # absolute: missing_results finds it from any folder
-        "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
-        "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
-        "[k] the pose after iteration k; an init that is no pose (refine_reasons bad_init: NaN, a "
-        "reflection) is kept as given and catre eval nocs counts it as a detection matching nothing",
-    }
-    if resume:
-        _check_resumable(out_dir, names, info)
-    run = _NocsRun(refiner, root, out_dir, iters, info, rep, vis, resume)
-    rep.wall = run_frames(
-        list(zip(frames, names, strict=True)), lambda item: item[0].frame_id, run.read, run.use,
-        rep.broken, desc=f"catre refine ({refiner.name})", unit="frame", progress=progress,
-        before=run.before,
-    )  # fmt: skip
-    rep.notes = sorted(run.notes)
-    if root is not None:
-        rep.n_without_init = frames_without_init(lambda: len(list_frames(root)), rep.done + len(rep.broken))
-    return rep
+    with claim_output(out):  # a second run into out at the same time is refused, not mixed in
+        out_dir = prepare_output_dir(out, overwrite, resume=resume)
+        settings = refiner.settings()
+        rep = RefineReport(refiner.name, "frame", out_dir, root or Path(init), iters=iters,
+                           device=settings["device"], precision=settings["precision"])  # fmt: skip
+        info = {
+            **settings,
+            "iters": iters,
+            "init": str(Path(init).resolve()),  # absolute: missing_results finds it from any folder
+            "note": "pred_RTs/pred_scales are the refined poses; objects with refine_ok False were not "
+            "refined (see refine_errors) and keep the initial pose; pred_RTs_iter[0] is the initial pose, "
+            "[k] the pose after iteration k; an init that is no pose (refine_reasons bad_init: NaN, a "
+            "reflection) is kept as given and catre eval nocs counts it as a detection matching nothing",
+        }
+        if resume:
+            _check_resumable(out_dir, names, info)
+        run = _NocsRun(refiner, root, out_dir, iters, info, rep, vis, resume)
+        rep.wall = run_frames(
+            list(zip(frames, names, strict=True)), lambda item: item[0].frame_id, run.read, run.use,
+            rep.broken, desc=f"catre refine ({refiner.name})", unit="frame", progress=progress,
+            before=run.before,
+        )  # fmt: skip
+        rep.notes = sorted(run.notes)
+        if root is not None:
+            seen = rep.done + len(rep.broken)
+            rep.n_without_init = frames_without_init(lambda: len(list_frames(root)), seen)
+        return rep

@@ -40,7 +40,7 @@ import numpy as np
 from ..data.formats.nocs import list_frames, read_frame
 from ..data.formats.results import ImageResult, result_to_dict, write_results_pkl
 from ..data.inits.sources import InitFrame, assign_gt, frame_key, prepare_output_dir, read_inits, results_name
-from ..data.io import atomic_write_text, check_output_path
+from ..data.io import atomic_write_text, check_output_path, claim_output
 from ..data.types import Frame, ObjectAnnotation
 from ..eval.tracking import pair_tracking_results
 from ..geometry.transforms import srt_from_pose
@@ -326,32 +326,41 @@ def track_sequences(
     root, seqs = sequences(data)
     rep = TrackRunReport(Path(out), sequences=len(seqs))
     by_key = _read_track_inits(init, data, seqs, rep)
-    prepare_output_dir(rep.out, overwrite)
-    tracker_args = {"iters": iters, "min_points": min_points, "max_step": max_step, "motion": motion}
-    Tracker(refiner, **tracker_args)  # bad arguments fail before any work
-    run = _TrackRun(refiner, root, by_key, jitter, seed, vis, rep, tracker_args)
-    items = [(scene, fid) for scene, fids in seqs.items() for fid in fids]
-    run_frames(items, lambda item: item[1], run.read, run.use, rep.broken, desc="catre track",
-               unit="frame", progress=progress, before=run.before)  # fmt: skip
-    run.end_scene()
-    if not rep.updates:
+    with claim_output(out):  # a second run into out at the same time is refused, not mixed in
+        prepare_output_dir(rep.out, overwrite)
+        tracker_args = {"iters": iters, "min_points": min_points, "max_step": max_step, "motion": motion}
+        Tracker(refiner, **tracker_args)  # bad arguments fail before any work
+        run = _TrackRun(refiner, root, by_key, jitter, seed, vis, rep, tracker_args)
+        items = [(scene, fid) for scene, fids in seqs.items() for fid in fids]
+        run_frames(items, lambda item: item[1], run.read, run.use, rep.broken, desc="catre track",
+                   unit="frame", progress=progress, before=run.before)  # fmt: skip
+        run.end_scene()
+        if not rep.updates:
+            return rep
+        # the same pairing as `catre eval tracking` on the written files: one implementation
+        rep.metrics = pair_tracking_results(run.written).evaluate()
+        rep.summary = _track_summary(
+            rep, refiner, init, jitter, motion, [d["image_path"] for d in run.written]
+        )
+        atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
         return rep
-    # the same pairing as `catre eval tracking` on the written files: one implementation
-    rep.metrics = pair_tracking_results(run.written).evaluate()
-    rep.summary = _track_summary(rep, refiner, init, jitter, motion)
-    atomic_write_text(rep.out / "tracking_metrics.json", json.dumps(rep.summary, indent=2) + "\n")
-    return rep
 
 
 def _track_summary(
-    rep: TrackRunReport, refiner: Refiner, init: str | os.PathLike[str] | None, jitter: str, motion: str
+    rep: TrackRunReport,
+    refiner: Refiner,
+    init: str | os.PathLike[str] | None,
+    jitter: str,
+    motion: str,
+    frame_ids: list[str],
 ) -> dict[str, Any]:
-    """What ``tracking_metrics.json`` holds."""
+    """What ``tracking_metrics.json`` holds (``frame_ids``: the results files written, by frame)."""
     return {
         **rep.metrics.summary(),
         "hz": rep.hz,
         "object_updates_per_s": rep.updates_per_s,
         "frames": rep.frames,
+        "frame_ids": frame_ids,  # what catre eval tracking checks a folder against
         "reinits": rep.reinits,
         "lost": rep.lost,
         "broken_frames": rep.broken,

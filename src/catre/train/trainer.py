@@ -34,6 +34,7 @@ from ..checks import check_device
 from ..data.camera import NAMED_INTRINSICS
 from ..data.dataset import InitNoise, NocsFrames, ObjectSampleDataset, collate
 from ..data.formats.nocs import read_instance_models
+from ..data.io import claim_output
 from ..data.sim.shapes import load_point_models, point_model_to_shape
 from ..data.sim.synth import SynthConfig, generate_dataset
 from ..eval.nocs import iou_3d_nocs
@@ -307,6 +308,17 @@ class Trainer:
         raise ValueError(f"optim.optimizer must be 'ranger' or 'adam', got {o.optimizer!r}")
 
     def run(self) -> TrainResult:
+        """Train to ``optim.max_steps`` (or ``max_minutes``), writing checkpoints to ``log.out_dir``.
+
+        The main process holds ``log.out_dir`` for the run (:func:`catre.data.io.claim_output`):
+        a second training into it at the same time is refused instead of mixing checkpoints.
+        """
+        if not self.dist.main:
+            return self._train()
+        with claim_output(self.out, what="log.out_dir"):
+            return self._train()
+
+    def _train(self) -> TrainResult:
         cfg, d, dev = self.cfg, self.dist, self.device
         o = cfg.optim
         if o.precision not in ("bf16", "fp32"):

@@ -10,6 +10,12 @@ origin* (``cam_R_m2c`` / ``cam_t_m2c``: ``x_cam = R @ x_model + t``); ``time`` i
 seconds for the whole image, the same on every row of an image, ``-1`` when unknown. Converting
 to this project's box-centre poses is :func:`catre.data.formats.bop.model_to_box_translation`.
 
+A row whose pose is no pose (``R`` or ``t`` NaN/inf, ``R`` a reflection or not orthonormal)
+refuses the whole file by default; ``read_bop_results(..., bad_poses="keep")`` (``catre refine
+--format bop``) keeps it with its values as given and the reason, naming the file and line, in
+:attr:`BopEstimate.error`: one bad row is reported, never refined, and refuses no other row. A
+malformed row (wrong columns, non-numbers, bad ids or time) refuses the file in both modes.
+
 Targets (``test_targets_bop19.json``): a list of ``{"scene_id", "im_id", "obj_id",
 "inst_count"}``, the (image, object) pairs a BOP19 evaluation counts.
 """
@@ -21,6 +27,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -54,6 +61,9 @@ class BopEstimate:
         R: (3, 3) float64 rotation model -> camera.
         t: (3,) float64 translation of the model origin, mm.
         time: seconds for the image, ``-1`` when unknown.
+        error: why ``R`` / ``t`` are no pose, naming the file and line ("" when they are one);
+            only :func:`read_bop_results` with ``bad_poses="keep"`` hands over such a row, its
+            values as given.
     """
 
     scene_id: int
@@ -63,6 +73,7 @@ class BopEstimate:
     R: np.ndarray
     t: np.ndarray
     time: float = UNKNOWN_TIME
+    error: str = ""
 
     def __post_init__(self) -> None:
         self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
@@ -95,7 +106,8 @@ def _parse_int(text: str, name: str, where: str) -> int:
     return v
 
 
-def _parse_floats(text: str, n: int, name: str, where: str) -> np.ndarray:
+def _parse_floats(text: str, n: int, name: str, where: str, finite: bool = True) -> np.ndarray:
+    """``n`` numbers; ``finite=False`` lets NaN / inf through (a kept bad pose, as given)."""
     parts = text.split()
     if len(parts) != n:
         raise ValueError(f"{where}: {name} must have {n} space-separated numbers, got {len(parts)}")
@@ -103,9 +115,25 @@ def _parse_floats(text: str, n: int, name: str, where: str) -> np.ndarray:
         a = np.array([float(p) for p in parts], dtype=np.float64)
     except ValueError:
         raise ValueError(f"{where}: {name} holds a non-number: {text.strip()!r}") from None
-    if not np.all(np.isfinite(a)):
+    if finite and not np.all(np.isfinite(a)):
         raise ValueError(f"{where}: {name} contains NaN or inf")
     return a
+
+
+def _pose_problem(R: np.ndarray, t: np.ndarray, where: str) -> str:
+    """Why ``R`` (3, 3) / ``t`` (3,) of a row are no pose ("" when they are one), naming ``where``:
+    the strict reader's words, a reflection named as one."""
+    for name, a in (("R", R), ("t", t)):
+        if not np.all(np.isfinite(a)):
+            return f"{where}: {name} contains NaN or inf"
+    det = float(np.linalg.det(R))
+    if det < 0:
+        return f"{where}: R is a reflection (det {det:.4g}), not a rotation matrix"
+    try:
+        check_rotations(R, f"{where}: R")
+    except ValueError as exc:
+        return str(exc)
+    return ""
 
 
 def _check_time(time: float, where: str) -> None:
@@ -113,16 +141,29 @@ def _check_time(time: float, where: str) -> None:
         raise ValueError(f"{where}: time must be >= 0 seconds or -1 (unknown), got {time}")
 
 
-def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
+def read_bop_results(
+    path: str | os.PathLike[str], bad_poses: Literal["refuse", "keep"] = "refuse"
+) -> list[BopEstimate]:
     """Read a BOP19 results CSV -> its estimates, in file order.
+
+    Args:
+        path: the CSV.
+        bad_poses: ``"refuse"`` (default): a row whose ``R`` / ``t`` are no pose (NaN/inf, ``R``
+            not a rotation: a reflection, not orthonormal) refuses the file; ``"keep"``: such a
+            row is returned with its values as given and the reason in
+            :attr:`BopEstimate.error` (module doc).
 
     Raises:
         FileNotFoundError: no such file.
         ValueError: naming the file and line: a missing/wrong header, a row without 7 columns,
             non-integer or negative ids, non-numbers, NaN/inf, an ``R`` that is not a rotation
-            (tolerance :data:`catre.checks.ROTATION_ATOL`), a negative time other than -1, or rows
-            of one image with different times.
+            (tolerance :data:`catre.checks.ROTATION_ATOL`; these two only with ``"refuse"``), a
+            negative time other than -1, or rows of one image with different times; a
+            ``bad_poses`` other than ``"refuse"`` / ``"keep"``.
     """
+    if bad_poses not in ("refuse", "keep"):
+        raise ValueError(f"bad_poses must be 'refuse' or 'keep', got {bad_poses!r}")
+    keep = bad_poses == "keep"
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"BOP results file not found: {p}")
@@ -146,11 +187,13 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
             raise ValueError(f"{where}: expected {len(_COLUMNS)} comma-separated columns, got {len(cols)}")
         scene_id, im_id, obj_id = (_parse_int(cols[i], _COLUMNS[i], where) for i in range(3))
         score = float(_parse_floats(cols[3], 1, "score", where)[0])
-        R = _parse_floats(cols[4], 9, "R", where).reshape(3, 3)
-        t = _parse_floats(cols[5], 3, "t", where)
+        R = _parse_floats(cols[4], 9, "R", where, finite=not keep).reshape(3, 3)
+        t = _parse_floats(cols[5], 3, "t", where, finite=not keep)
         time = float(_parse_floats(cols[6], 1, "time", where)[0])
         _check_time(time, where)
-        check_rotations(R, f"{where}: R")
+        error = _pose_problem(R, t, where) if keep else ""
+        if not keep:
+            check_rotations(R, f"{where}: R")
         # BOP's running time is per image: one image with two times is a broken file
         first = times.setdefault((scene_id, im_id), (time, n))
         if first[0] != time:
@@ -158,7 +201,7 @@ def read_bop_results(path: str | os.PathLike[str]) -> list[BopEstimate]:
                 f"{where}: time {time} differs from {first[0]} on line {first[1]} for the same image "
                 f"(scene {scene_id}, image {im_id}); BOP times are per image"
             )
-        out.append(BopEstimate(scene_id, im_id, obj_id, score, R, t, time))
+        out.append(BopEstimate(scene_id, im_id, obj_id, score, R, t, time, error))
     return out
 
 
@@ -168,11 +211,13 @@ def check_millimetres(estimates: Sequence[BopEstimate], path: str | os.PathLike[
     would report wrong poses. One check for every reader (refine, eval).
 
     Raises:
-        ValueError: naming ``path``, when the median z of ``estimates`` is under 10 (mm).
+        ValueError: naming ``path``, when the median z of ``estimates`` is under 10 (mm); rows
+            kept as no pose (:attr:`BopEstimate.error`) or with a NaN/inf z do not count.
     """
-    if not estimates:
+    zs = [e.t[2] for e in estimates if not e.error and math.isfinite(e.t[2])]
+    if not zs:
         return
-    z = float(np.median([e.t[2] for e in estimates]))
+    z = float(np.median(zs))
     if z < 10.0:
         raise ValueError(
             f"{path}: the translations look like metres, not millimetres (median z {z:.4g}); BOP19 "

@@ -42,7 +42,7 @@ from ..formats import nocs
 from ..formats.bop import list_bop_frames, load_models_info, read_bop_frame, read_bop_scene
 from ..formats.bop_results import BopEstimate, write_bop_results
 from ..formats.results import ImageResult, encode_rle, write_init_json, write_results_pkl
-from ..io import check_output_path
+from ..io import check_output_path, claim_output
 from ..sim.masks import MaskNoise, corrupt_mask
 from ..types import Frame, ObjectAnnotation
 from .sources import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, results_name
@@ -505,20 +505,42 @@ def perturb_dataset(
 
     An ``out`` directory that already holds ``results_*.pkl`` files is refused (a later
     ``catre eval nocs`` would count them) unless ``overwrite``, which deletes those files first;
-    likewise an existing JSON file.
+    likewise an existing JSON file. The output is held for the run (:func:`catre.data.io.claim_output`:
+    a lock file in the directory, next to a JSON file), so a second run into it at the same time is
+    refused (``ValueError`` naming ``out`` and the other run's PID) instead of mixing its files in.
     """
     if fmt not in ("results", "json"):
         raise ValueError(f"fmt must be 'results' or 'json', got {fmt!r}")
     prof = profile_by_name(profile, multiplier)
     check_count(seed, "seed", 0)
     out_p = check_output_path(out, {"--data": data, "--split": split_file})
-    stale = sorted(out_p.glob("results_*.pkl")) if fmt == "results" and out_p.is_dir() else []
     if fmt == "results" and out_p.exists() and not out_p.is_dir():
         raise ValueError(f"out {out_p} is a file; --format results writes a directory")
     if fmt == "json" and out_p.is_dir():
         raise ValueError(
             f"out {out_p} is a directory; --format json writes one file (e.g. {out_p}/init.json)"
         )
+    # held from the check for earlier files to the last write: two runs into one out never mix
+    with claim_output(out_p, folder=fmt == "results"):
+        return _perturb_into(
+            data, prof, profile, out_p, seed, fmt, split_file, overwrite, progress, mask_noise
+        )
+
+
+def _perturb_into(
+    data: str | os.PathLike[str],
+    prof: NoiseProfile | GtNoise,
+    profile: str,
+    out_p: Path,
+    seed: int,
+    fmt: Literal["results", "json"],
+    split_file: str | os.PathLike[str] | None,
+    overwrite: bool,
+    progress: bool,
+    mask_noise: MaskNoise | str | None,
+) -> PerturbReport:
+    """:func:`perturb_dataset` once its arguments are checked and ``out_p`` is claimed."""
+    stale = sorted(out_p.glob("results_*.pkl")) if fmt == "results" and out_p.is_dir() else []
     if (stale or (fmt == "json" and out_p.exists())) and not overwrite:
         what = f"{len(stale)} results_*.pkl files" if stale else "the file"
         raise ValueError(
@@ -529,7 +551,7 @@ def perturb_dataset(
     frame_ids = nocs.list_frames(data, split_file)
     if not frame_ids:
         raise FileNotFoundError(f"no frames (*_meta.txt) under {data}")
-    rep = PerturbReport(Path(out))
+    rep = PerturbReport(out_p)
     inits: dict[str, list[ObjectAnnotation]] = {}
     for fid in tqdm(frame_ids, desc=f"perturb ({profile})", unit="frame", disable=not progress):
         frame = nocs.read_frame(data, fid)
@@ -573,17 +595,32 @@ def perturb_bop(
     (:data:`BOP_PROFILES`; rotation about a random axis, translation larger along the viewing ray)
     with its own generator (:func:`object_rng` of the frame id and gt index), and written back as
     the pose of the model origin (mm); ``score`` falls with the error, ``time`` is -1.
-    ``multiplier`` scales the rotation and translation stds.
+    ``multiplier`` scales the rotation and translation stds. A second run into ``out`` at the same
+    time is refused (:func:`catre.data.io.claim_output`, a lock file next to it).
     """
     if profile not in BOP_PROFILES:
         raise ValueError(f"unknown BOP profile {profile!r}; known: {', '.join(sorted(BOP_PROFILES))}")
     m = _check_multiplier(multiplier)
     check_count(seed, "seed", 0)
     check_output_path(out, {"--data": data, "--models": models})
-    if Path(out).exists() and not overwrite:
-        raise ValueError(
-            f"out {out} already exists; pass overwrite=True (catre perturb --overwrite) to replace it"
-        )
+    with claim_output(out, folder=False):  # a second run into this file at once is refused
+        if Path(out).exists() and not overwrite:
+            raise ValueError(
+                f"out {out} already exists; pass overwrite=True (catre perturb --overwrite) to replace it"
+            )
+        return _perturb_bop_into(data, models, out, profile, seed, m, progress)
+
+
+def _perturb_bop_into(
+    data: str | os.PathLike[str],
+    models: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    profile: str,
+    seed: int,
+    m: float,
+    progress: bool,
+) -> PerturbReport:
+    """:func:`perturb_bop` once its arguments are checked and ``out`` is claimed."""
     base = BOP_PROFILES[profile]
     rot, trans = (m * base.rot_deg[0], m * base.rot_deg[1]), (m * base.trans_cm[0], m * base.trans_cm[1])
     prof = replace(base, rot_deg=rot, trans_cm=trans)

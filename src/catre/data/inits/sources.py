@@ -312,7 +312,11 @@ def missing_results(path: str | os.PathLike[str]) -> tuple[Path, int, list[str]]
 
 
 def read_bop_inits(
-    path: str | os.PathLike[str], infos: Mapping[int, Any], names: Mapping[int, str] | None = None
+    path: str | os.PathLike[str],
+    infos: Mapping[int, Any],
+    names: Mapping[int, str] | None = None,
+    *,
+    bad_poses: Literal["refuse", "keep"] = "refuse",
 ) -> tuple[list[InitFrame], list[Any]]:
     """Read a BOP19 results CSV: ``(one InitFrame per image, the CSV rows)``.
 
@@ -320,12 +324,15 @@ def read_bop_inits(
     metres) with the box of ``infos`` (``models_info.json``, :func:`catre.data.formats.bop.load_models_info`)
     as its size; ``index`` is the row number, ``frame_id`` ``"{scene_id:06d}/{im_id:06d}"``.
     ``names`` maps an obj_id to a category name (default ``"obj_{obj_id:06d}"``).
+    ``bad_poses="keep"``: a row whose pose is no pose (NaN/inf, a reflection, not orthonormal) is
+    kept as given, its reason (file and line) in :attr:`InitObject.error`, as :func:`read_inits`
+    does for NOCS inits; ``"refuse"`` refuses the file.
 
     Raises:
-        ValueError: the CSV is malformed or empty, names an obj_id ``infos`` lacks, or holds
-            translations in metres.
+        ValueError: the CSV is malformed or empty, names an obj_id ``infos`` lacks, holds
+            translations in metres, or (``"refuse"``) a row that is no pose.
     """
-    rows = read_bop_results(path)
+    rows = read_bop_results(path, bad_poses=bad_poses)
     if not rows:
         raise ValueError(f"{path}: holds no estimates")
     unknown = sorted({e.obj_id for e in rows} - set(infos))
@@ -349,6 +356,7 @@ def read_bop_inits(
                     score=e.score,
                     source=f"{path}: row {i + 1}",
                     index=i,
+                    error=e.error,
                 )
             )
         frames.append(InitFrame(f"{scene_id:06d}/{im_id:06d}", objs, None, Path(path), False))

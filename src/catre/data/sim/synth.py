@@ -51,7 +51,7 @@ from catre.checks import check_count
 from catre.geometry.symmetry import CATEGORIES, category_id
 
 from ..camera import REAL275, Intrinsics
-from ..io import atomic_write_bytes, atomic_write_text, load_pickle
+from ..io import atomic_write_bytes, atomic_write_text, claim_output, load_pickle
 from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
 from .synth_bop import bop_frame_done, finish_bop, write_bop_frame, write_bop_models
@@ -656,7 +656,8 @@ def generate_dataset(
 
     Resumable: frames already complete in ``out_dir`` (their ``_meta.txt`` exists, written last)
     are kept and the rest rendered, with the same files as an uninterrupted run;
-    ``synth_info.json`` is written last and marks the data set as complete.
+    ``synth_info.json`` is written last and marks the data set as complete. A second run into
+    ``out_dir`` at the same time is refused (:func:`catre.data.io.claim_output`).
     """
     cfg = config or SynthConfig()
     if n_scenes < 1:
@@ -667,7 +668,14 @@ def generate_dataset(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out_dir {out} is a file; a directory is needed")
-    out.mkdir(parents=True, exist_ok=True)
+    with claim_output(out, what="out_dir"):  # two runs into one folder at once: the second refused
+        return _generate_into(out, n_scenes, seed, cfg, workers, progress)
+
+
+def _generate_into(
+    out: Path, n_scenes: int, seed: int, cfg: SynthConfig, workers: int, progress: bool
+) -> SynthReport:
+    """:func:`generate_dataset` once its arguments are checked and ``out`` is claimed."""
     K = cfg.intrinsics
     cam = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": K.width, "height": K.height}
     # What the frames depend on: a resumed run must be the same data set, never a mixture.
