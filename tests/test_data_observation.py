@@ -71,6 +71,36 @@ def test_backproject_skips_zero_depth_and_applies_mask():
     np.testing.assert_array_equal(backproject(z, SMALL.K, mask.astype(bool)), pts)
 
 
+@given(st.integers(0, 2**32 - 1), st.sampled_from(["empty", "pixel", "blob", "edges", "scattered", "all"]))
+@settings(max_examples=60, deadline=None)
+def test_backproject_in_the_mask_box_equals_the_whole_image_scan(seed, kind):
+    # backproject_metres scans only the mask's bounding box: the same points, pixels and order as
+    # the plain row-major scan of the whole image, for any mask
+    rng = np.random.default_rng(seed)
+    z = plane_depth_m()
+    z[rng.random((H, W)) < 0.2] = 0.0  # holes, also inside the masks
+    mask = np.zeros((H, W), bool)
+    if kind == "pixel":
+        mask[rng.integers(H), rng.integers(W)] = True
+    elif kind == "blob":
+        v0, u0 = rng.integers(0, H - 1), rng.integers(0, W - 1)
+        mask[v0 : v0 + rng.integers(1, H), u0 : u0 + rng.integers(1, W)] = True
+    elif kind == "edges":  # the box spans the whole image
+        mask[0, rng.integers(W)] = mask[H - 1, rng.integers(W)] = True
+        mask[rng.integers(H), 0] = mask[rng.integers(H), W - 1] = True
+    elif kind == "scattered":
+        mask = rng.random((H, W)) < 0.05
+    elif kind == "all":
+        mask[:] = True
+    pts, pix = backproject_pixels(z, SMALL.K, mask, depth_scale=1.0)
+    v, u = np.nonzero((z > 0) & mask)
+    zz = z[v, u]
+    ref = np.stack([(u - SMALL.cx) * zz / SMALL.fx, (v - SMALL.cy) * zz / SMALL.fy, zz], axis=-1)
+    np.testing.assert_array_equal(pts, ref.astype(np.float32))
+    np.testing.assert_array_equal(pix, np.stack([v, u], axis=-1))
+    assert pts.shape == (len(v), 3) and pix.dtype == np.int64 and pts.dtype == np.float32
+
+
 @given(
     st.integers(0, H - 1),
     st.integers(0, W - 1),
