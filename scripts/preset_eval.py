@@ -68,6 +68,7 @@ VARIANTS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
 for _k in (1, 2, 3):  # point-sampling seeds: how much of a difference the sampling alone makes
     VARIANTS[f"fast_seed{_k}"] = ("catre", "fast", {"seed": _k})
     VARIANTS[f"fast_trim_seed{_k}"] = ("catre", "fast", {"base_trim": 0.03, "seed": _k})
+    VARIANTS[f"fast_trim5_seed{_k}"] = ("catre", "fast", {"base_trim": 0.05, "seed": _k})
 SETS = ("heldout", "real_maskrcnn", "real_leak_0", "real_leak_5", "real_leak_10", "real_leak_20")
 
 
