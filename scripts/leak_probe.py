@@ -60,7 +60,7 @@ from catre.data.formats.nocs import read_frame
 from catre.data.formats.results import decode_rle, encode_rle, read_raw_results
 from catre.data.inits.perturb import perturb_dataset
 from catre.data.inits.sources import PRED_INST_IDS_KEY, PRED_MASKS_RLE_KEY, object_seed, read_inits
-from catre.data.io import load_pickle
+from catre.data.pickles import load_pickle
 from catre.data.priors import bundled_prior
 from catre.data.sim.masks import mask_profile
 from catre.data.sim.shapes import real_instance_shapes

@@ -36,7 +36,7 @@ from catre.data.formats.nocs import read_frame
 from catre.data.formats.results import read_raw_results
 from catre.data.inits.perturb import perturb_dataset
 from catre.data.inits.sources import read_inits
-from catre.data.io import load_pickle
+from catre.data.pickles import load_pickle
 from catre.data.priors import load_mean_shapes
 from catre.data.sim.masks import mask_profile
 from catre.data.sim.shapes import real_instance_shapes

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from catre.data.io import load_pickle
+from catre.data.pickles import load_pickle
 from catre.geometry.symmetry import category_id
 
 

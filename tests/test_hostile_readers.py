@@ -49,7 +49,8 @@ from catre.data.formats.results import (
     read_results_pkl,
 )
 from catre.data.inits.sources import read_inits
-from catre.data.io import atomic_write_bytes, atomic_write_text, load_pickle
+from catre.data.io import atomic_write_bytes, atomic_write_text
+from catre.data.pickles import load_pickle
 
 #: Stated bound on the traced peak allocation of one read of a fuzzed file (all files are < 1 MB):
 #: an RLE mask of up to MAX_RLE_PIXELS decoded once as uint8 and once as bool, or a pickle's
@@ -247,7 +248,7 @@ ATTACKS: dict[str, bytes] = {
 #: Entry points that read data pickles (label pickles, results pickles, inits, synth --models).
 _PROBE = r"""
 import json, sys
-from catre.data.io import load_pickle
+from catre.data.pickles import load_pickle
 from catre.data.formats.nocs import read_label
 from catre.data.formats.results import read_results_pkl
 from catre.data.inits.sources import read_inits

@@ -10,7 +10,7 @@ import pytest
 
 from catre.cli.main import main
 from catre.data.inits.perturb import perturb_dataset
-from catre.data.io import load_pickle
+from catre.data.pickles import load_pickle
 from catre.data.priors import load_mean_shapes
 from catre.data.sim.synth import SynthConfig, generate_dataset
 

@@ -24,8 +24,8 @@ import numpy as np
 from catre.geometry.boxes import box_axes, box_corners, model_box
 from catre.geometry.symmetry import CATEGORIES
 
-from .io import load_pickle
 from .observation import sample_points
+from .pickles import load_pickle
 
 __all__ = [
     "axes_prior",
@@ -103,7 +103,7 @@ def load_mean_shapes(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
       * anything else: a pickle of a dict ``category -> (M, 3)`` such as the reference's
         ``cr_normed_mean_model_points_spd.pkl`` (already normalised; normalising it again is a
         no-op up to float precision). A subset of the categories is allowed. Read with
-        :func:`catre.data.io.load_pickle` (a restricted unpickler: arrays and plain data only).
+        :func:`catre.data.pickles.load_pickle` (a restricted unpickler: arrays and plain data only).
 
     Returns:
         dict category -> (M, 3) float32, in ``CATEGORIES`` order.

@@ -63,8 +63,9 @@ from ..data.inits.sources import (
     prepare_output_dir,
     read_inits,
 )
-from ..data.io import check_output_path, claim_output, load_pickle
+from ..data.io import check_output_path, claim_output
 from ..data.observation import FailReason
+from ..data.pickles import load_pickle
 from ..data.types import Frame, ObjectAnnotation
 from ..geometry.boxes import mask_box
 from ..model.catre import CATRE

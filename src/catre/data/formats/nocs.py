@@ -24,7 +24,8 @@ from ...checks import as_finite_array, as_real_array, as_whole_array, check_id, 
 from ...geometry.symmetry import CATEGORIES
 from ..camera import CAMERA25, NAMED_INTRINSICS, REAL275, Intrinsics
 from ..depth import load_depth, read_image
-from ..io import load_json, load_pickle, natural_key
+from ..io import load_json, natural_key
+from ..pickles import load_pickle
 from ..types import Frame, ObjectAnnotation, ReadReport
 
 __all__ = [

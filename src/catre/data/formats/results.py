@@ -42,8 +42,9 @@ from ...geometry.boxes import mask_box
 from ...geometry.rotations import is_rotation
 from ...geometry.symmetry import CATEGORIES
 from ...geometry.transforms import pose_from_srt
-from ..io import atomic_write_bytes, atomic_write_text, load_json, load_pickle, natural_key
+from ..io import atomic_write_bytes, atomic_write_text, load_json, natural_key
 from ..observation import FailReason
+from ..pickles import load_pickle
 from ..types import ObjectAnnotation, ReadReport
 
 __all__ = [

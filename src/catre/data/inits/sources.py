@@ -48,7 +48,7 @@ from ...geometry.boxes import Box, box_iou_2d, mask_box  # the 2D boxes live in 
 from ..formats.bop import model_to_box_translation
 from ..formats.bop_results import check_millimetres, group_by_image, read_bop_results
 from ..formats.results import POSE_ERROR_KEY, decode_rle, read_init_json, read_results_dir
-from ..io import load_pickle
+from ..pickles import load_pickle
 from ..types import Frame, ObjectAnnotation
 
 __all__ = [

@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from catre.geometry.symmetry import CATEGORIES
 
-from ..io import load_pickle
+from ..pickles import load_pickle
 
 __all__ = [
     "REAL275_SIZE_STATS",

@@ -51,7 +51,8 @@ from catre.checks import check_count
 from catre.geometry.symmetry import CATEGORIES, category_id
 
 from ..camera import REAL275, Intrinsics
-from ..io import atomic_write_bytes, atomic_write_text, claim_output, load_pickle
+from ..io import atomic_write_bytes, atomic_write_text, claim_output
+from ..pickles import load_pickle
 from .render import RenderResult, apply_depth_noise, nocs_map, render_scene, rotate_points, shade_lambertian
 from .shapes import ShapeModel, make_shape
 from .synth_bop import bop_frame_done, finish_bop, write_bop_frame, write_bop_models
