@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     from catre.data.formats.results import read_raw_results as load_raw_results
     from catre.data.inits.sources import missing_results
     from catre.data.io import atomic_write_text
-    from catre.eval.nocs import evaluate_nocs
+    from catre.eval.nocs import check_comparable, evaluate_nocs
     from catre.eval.plots import ITER_RTS_KEY, evaluate_curves, iteration_table, plot_ap_curves
     from catre.eval.report import summaries_table
 
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         labels = [Path(args.results).name]
     sets = [load_raw_results(p) for p in paths]
     if args.compare:
-        _check_same_frames(paths, sets)
+        check_comparable(paths, sets)
     for p in paths:
         gap = missing_results(p)
         if gap is not None:
@@ -168,51 +168,6 @@ def run(args: argparse.Namespace) -> int:
         extra = " and iteration tables" if any(ITER_RTS_KEY in d for r in sets for d in r) else ""
         print(f"wrote the AP curves{extra} to {out}")
     return 0
-
-
-def _check_same_frames(paths: list[str], sets: list[list[dict[str, Any]]]) -> None:
-    """Two results sets compare only on the same frames (their ``image_path`` entries) with the
-    same ground truth in each (:func:`catre.eval.nocs.ground_truth_difference`)."""
-    from catre.eval.nocs import ground_truth_difference
-
-    keys = [{str(d.get("image_path")) for d in s} for s in sets]
-    if any("None" in k for k in keys):
-        return  # a file without image paths: nothing to match on
-    a_only, b_only = sorted(keys[0] - keys[1]), sorted(keys[1] - keys[0])
-    if a_only or b_only:
-        raise ValueError(
-            f"--compare: {paths[0]} and {paths[1]} cover different frames ({len(a_only)} only in the first, "
-            f"e.g. {a_only[:2]}; {len(b_only)} only in the second, e.g. {b_only[:2]}): their scores would "
-            "not compare"
-        )
-    # the same frame ids are not the same frames when the gt differs (e.g. another data set)
-    by_frame = {str(d.get("image_path")): d for d in sets[1]}
-    differ = []
-    for d in sets[0]:
-        frame = str(d.get("image_path"))
-        why = ground_truth_difference(d, by_frame[frame])
-        if why is not None:
-            differ.append((frame, why))
-    if differ:
-        frame, why = differ[0]
-        raise ValueError(
-            f"--compare: {_frame_file(paths[0], frame)} and {_frame_file(paths[1], frame)} hold different "
-            f"ground truth for frame {frame!r} ({why}; {len(differ)} of the {len(sets[0])} shared frames "
-            "differ): results of another data set? their scores would not compare"
-        )
-
-
-def _frame_file(path: str, frame: str) -> str:
-    """The file of ``path`` that holds ``frame`` where its name says so, else ``path`` itself."""
-    from catre.data.inits.sources import results_name
-
-    p = Path(path)
-    if p.is_dir():
-        parts = frame.replace("\\", "/").strip("/").split("/")
-        for name in (results_name(frame), results_name("/".join(parts[-2:]))):  # "scene_1/0000"
-            if (p / name).is_file():
-                return str(p / name)
-    return str(p)
 
 
 def run_tracking(args: argparse.Namespace) -> int:

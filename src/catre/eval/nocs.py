@@ -49,13 +49,16 @@ last among candidates; SPD clips it (and scales radians by ``* 180 / pi`` instea
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from ..data.formats.results import bad_init_flags, pose_problem
+from ..data.inits.sources import results_name
 from ..geometry.boxes import BOX_CORNER_SIGNS
 from ..geometry.symmetry import CATEGORIES, is_symmetric
 
@@ -70,6 +73,7 @@ __all__ = [
     "DEFAULT_SHIFT_THRESHOLDS",
     "SUMMARY_KEYS",
     "NocsReport",
+    "check_comparable",
     "evaluate_nocs",
     "ground_truth_difference",
     "iou_3d_nocs",
@@ -678,3 +682,55 @@ def ground_truth_difference(
         elif va.tolist() != vb.tolist():
             return f"{key}: {va.tolist()!r:.80} vs {vb.tolist()!r:.80}"
     return None
+
+
+def _frame_file(path: str | os.PathLike[str], frame: str) -> str:
+    """The file of ``path`` that holds ``frame`` where its name says so, else ``path`` itself."""
+    p = Path(path)
+    if p.is_dir():
+        parts = frame.replace("\\", "/").strip("/").split("/")
+        for name in (results_name(frame), results_name("/".join(parts[-2:]))):  # "scene_1/0000"
+            if (p / name).is_file():
+                return str(p / name)
+    return str(p)
+
+
+def check_comparable(
+    paths: Sequence[str | os.PathLike[str]], sets: Sequence[Sequence[Mapping[str, Any]]]
+) -> None:
+    """Two results sets (``catre eval nocs --compare``) compare only on the same frames (their
+    ``image_path`` entries) with the same ground truth in each (:func:`ground_truth_difference`).
+
+    Args:
+        paths: the two sets' paths (for the messages).
+        sets: their per-frame results dicts. Sets without image paths are not checked.
+
+    Raises:
+        ValueError: naming both sets: they cover other frames, or a frame id holds other ground
+            truth in each (naming the files, the frame and the key).
+    """
+    keys = [{str(d.get("image_path")) for d in s} for s in sets]
+    if any("None" in k for k in keys):
+        return  # a file without image paths: nothing to match on
+    a_only, b_only = sorted(keys[0] - keys[1]), sorted(keys[1] - keys[0])
+    if a_only or b_only:
+        raise ValueError(
+            f"--compare: {paths[0]} and {paths[1]} cover different frames ({len(a_only)} only in the first, "
+            f"e.g. {a_only[:2]}; {len(b_only)} only in the second, e.g. {b_only[:2]}): their scores would "
+            "not compare"
+        )
+    # the same frame ids are not the same frames when the gt differs (e.g. another data set)
+    by_frame = {str(d.get("image_path")): d for d in sets[1]}
+    differ = []
+    for d in sets[0]:
+        frame = str(d.get("image_path"))
+        why = ground_truth_difference(d, by_frame[frame])
+        if why is not None:
+            differ.append((frame, why))
+    if differ:
+        frame, why = differ[0]
+        raise ValueError(
+            f"--compare: {_frame_file(paths[0], frame)} and {_frame_file(paths[1], frame)} hold different "
+            f"ground truth for frame {frame!r} ({why}; {len(differ)} of the {len(sets[0])} shared frames "
+            "differ): results of another data set? their scores would not compare"
+        )
