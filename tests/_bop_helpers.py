@@ -12,7 +12,7 @@ from PIL import Image
 from catre.data.camera import Intrinsics
 from catre.data.formats.bop_results import BopEstimate
 from catre.data.sim.render import render_scene
-from catre.geometry.rotations import rotation_about_axis
+from catre.geometry.rotations import perturb_rotation, rotation_about_axis
 
 H, W = 120, 160
 K = np.array([[300.0, 0, 80], [0, 300, 60], [0, 0, 1]])
@@ -105,3 +105,14 @@ def gt_estimates(score: float = 1.0, time: float = -1.0) -> list[BopEstimate]:
     return [
         BopEstimate(SCENE_ID, im, oid, score, R, t, time) for im, objs in IMAGES.items() for oid, R, t in objs
     ]
+
+
+def perturbed_estimates(seed: int = 1) -> list[BopEstimate]:
+    """The ground truth as BOP estimates, each turned by 4 deg about a random axis and moved by
+    N(0, 3 mm) per axis, scores 0.5, 0.6, ... (a BOP19 init CSV's rows)."""
+    rng = np.random.default_rng(seed)
+    return [
+        BopEstimate(e.scene_id, e.im_id, e.obj_id, 0.5 + 0.1 * i, perturb_rotation(e.R, np.deg2rad(4), rng),
+                    e.t + rng.normal(0, 3.0, 3), -1.0)
+        for i, e in enumerate(gt_estimates())
+    ]  # fmt: skip

@@ -7,10 +7,12 @@ import pickle
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from catre.data.camera import REAL275, Intrinsics
+from catre.data.formats.results import read_init_json, read_results_dir
 
 
 def assert_copied_through(src: dict, got: dict) -> None:
@@ -25,6 +27,21 @@ def assert_copied_through(src: dict, got: dict) -> None:
         else:
             assert src[k] == got[k]
     assert got["refine_info"]["method"] == "none"
+
+
+def assert_json_copied_through(init_json: Path, out: Path, size_rtol: float) -> None:
+    """The results ``catre refine --method none`` wrote to ``out`` from ``init_json``: every frame
+    holds its init objects in order, poses to 1e-12, sizes to ``size_rtol`` (the size is read back
+    as ``cbrt(det(sR))`` of float32 rotations), scores to float32, and its ground truth."""
+    inits = read_init_json(init_json)
+    for r in read_results_dir(out):
+        objs = inits[r.frame_id]
+        assert len(r.pred) == len(objs) and len(r.gt) > 0
+        for p, o in zip(r.pred, objs, strict=True):
+            np.testing.assert_allclose(p.R, o.R, atol=1e-12)
+            np.testing.assert_allclose(p.t, o.t, atol=1e-12)
+            np.testing.assert_allclose(p.size, o.size, rtol=size_rtol)
+            assert p.score == pytest.approx(o.score, rel=1e-6)
 
 
 def seeded_rotation(seed: int) -> np.ndarray:

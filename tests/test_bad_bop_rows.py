@@ -10,12 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _bop_helpers import SCENE_ID, gt_estimates, make_bop_dataset
+from _bop_helpers import SCENE_ID, make_bop_dataset, perturbed_estimates
 from catre.cli.main import main
 from catre.data.formats.bop import load_models_info
-from catre.data.formats.bop_results import BopEstimate, check_millimetres, read_bop_results, write_bop_results
+from catre.data.formats.bop_results import check_millimetres, read_bop_results, write_bop_results
 from catre.data.inits.sources import read_bop_inits
-from catre.geometry.rotations import perturb_rotation
 from catre.pipeline import evaluate_bop
 
 
@@ -25,12 +24,7 @@ def bop(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path, Pat
     """(split, models, init CSV, the same CSV plus a last row whose R is a reflection)."""
     root = tmp_path_factory.mktemp("bop")
     split, models = make_bop_dataset(root)
-    rng = np.random.default_rng(1)
-    ests = [
-        BopEstimate(e.scene_id, e.im_id, e.obj_id, 0.5 + 0.1 * i, perturb_rotation(e.R, np.deg2rad(4), rng),
-                    e.t + rng.normal(0, 3.0, 3), -1.0)
-        for i, e in enumerate(gt_estimates())
-    ]  # fmt: skip
+    ests = perturbed_estimates()
     good = write_bop_results(root / "init.csv", ests)
     lines = good.read_text().splitlines()
     f = lines[1].split(",")  # image 0's first row, mirrored: the same image, the file's last row

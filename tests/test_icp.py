@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _reader_helpers import assert_copied_through
+from _reader_helpers import assert_copied_through, assert_json_copied_through
 from _refine_helpers import identity_model
 from catre.baselines import IcpRefiner, NoRefiner, icp_refine, require_open3d
 from catre.cli.main import main
@@ -113,16 +113,7 @@ def test_method_none_reproduces_the_init(data: Path, tmp_path: Path) -> None:
     out_js = tmp_path / "none_js"
     rep = refine_dataset(data, js, out_js, NoRefiner(), progress=False)
     assert rep.done == 2 and rep.method == "none"
-    inits = read_init_json(js)
-    for r in read_results_dir(out_js):
-        objs = inits[r.frame_id]
-        assert len(r.pred) == len(objs) and len(r.gt) > 0
-        for p, o in zip(r.pred, objs, strict=True):
-            np.testing.assert_allclose(p.R, o.R, atol=1e-12)
-            np.testing.assert_allclose(p.t, o.t, atol=1e-12)
-            # cbrt(det(sR)) of a float32-orthonormal label rotation: exact to ~1e-9 only
-            np.testing.assert_allclose(p.size, o.size, rtol=1e-8)
-            assert p.score == pytest.approx(o.score, rel=1e-6)  # float32 in results files
+    assert_json_copied_through(js, out_js, size_rtol=1e-8)
 
 
 def test_baseline_icp_on_synthetic_frames(data: Path, tmp_path: Path) -> None:

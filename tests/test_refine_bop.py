@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _bop_helpers import IMAGES, SCENE_ID, gt_estimates, make_bop_dataset
+from _bop_helpers import IMAGES, SCENE_ID, make_bop_dataset, perturbed_estimates
 from _refine_helpers import identity_model
 from catre.cli.main import main
 from catre.data.formats.bop import (
@@ -22,7 +22,7 @@ from catre.data.formats.bop import (
 )
 from catre.data.formats.bop_results import BopEstimate, read_bop_results, write_bop_results
 from catre.data.inits.sources import InitObject, assign_gt
-from catre.geometry.rotations import perturb_rotation, random_rotation
+from catre.geometry.rotations import random_rotation
 from catre.model.checkpoint import save_checkpoint
 from catre.pipeline import parse_categories
 
@@ -34,12 +34,7 @@ def bop(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     """(split, models, init CSV): the gt perturbed, plus an init of an object the image lacks."""
     root = tmp_path_factory.mktemp("bop")
     split, models = make_bop_dataset(root)
-    rng = np.random.default_rng(1)
-    ests = [
-        BopEstimate(e.scene_id, e.im_id, e.obj_id, 0.5 + 0.1 * i, perturb_rotation(e.R, np.deg2rad(4), rng),
-                    e.t + rng.normal(0, 3.0, 3), -1.0)
-        for i, e in enumerate(gt_estimates())
-    ]  # fmt: skip
+    ests = perturbed_estimates()
     ests.append(BopEstimate(SCENE_ID, 2, 1, 0.3, np.eye(3), [0.0, 0.0, 500.0]))  # image 2 has no obj 1
     return split, models, write_bop_results(root / "init.csv", ests)
 

@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 import catre
-from _reader_helpers import assert_copied_through
+from _reader_helpers import assert_copied_through, assert_json_copied_through
 from _refine_helpers import identity_model
 from catre.cli.main import main
 from catre.data.formats.nocs import list_frames, load_pickle, read_frame
@@ -463,15 +463,7 @@ def test_refine_method_none_reproduces_the_init(
     out_js = tmp_path / "none_js"
     assert main(["refine", "--method", "none", "--data", str(data), "--init", str(js), "--out", str(out_js),
                  "--no-progress"]) == 0  # fmt: skip
-    inits = read_init_json(js)
-    for r in read_results_dir(out_js):
-        objs = inits[r.frame_id]
-        assert len(r.pred) == len(objs) and len(r.gt) > 0
-        for p, o in zip(r.pred, objs, strict=True):
-            np.testing.assert_allclose(p.R, o.R, atol=1e-12)
-            np.testing.assert_allclose(p.t, o.t, atol=1e-12)
-            np.testing.assert_allclose(p.size, o.size, rtol=1e-7)  # cbrt(det(sR)) of float32 rotations
-            assert p.score == pytest.approx(o.score, rel=1e-6)  # float32 in results files
+    assert_json_copied_through(js, out_js, size_rtol=1e-7)
     capsys.readouterr()
     assert main(["refine", "--method", "none", "--init", str(js), "--out", str(tmp_path / "x"),
                  "--no-progress"]) == 1  # fmt: skip
